@@ -1,0 +1,1 @@
+"""Clients of the recede agent server (the gRPC client arrives with the server)."""

@@ -1,0 +1,446 @@
+"""The in-process agent: one task, one planner and one plant state.
+
+This is the object the gRPC servicer and the Zenoh publisher adapt; it knows nothing of either.
+It mirrors MJPC's agent service:
+
+* the plant is the task's model with its own timestep; planning uses a copy with
+  ``agent_timestep`` and ``agent_integrator``;
+* ``set_state`` writes the state, runs ``mj_forward`` and the task's transition;
+* ``planner_step`` runs planner iterations from the latest state under the latest cost snapshot;
+* ``get_action`` reads the last published policy without waiting for a running iteration;
+* ``step`` advances the plant one physics step with the policy (after the transition);
+* weights, parameters and mode are swapped in as a whole new :class:`CostConfig` between
+  iterations, so an iteration never sees half of a change.
+
+Thread safety: every method may be called from any thread. State and configuration changes are
+serialised by one lock; planner iterations by another, so actions and state stay readable while
+an iteration runs.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import threading
+from collections.abc import Mapping, Sequence
+
+import mujoco
+import numpy as np
+
+from recede.server.cost import term_values
+from recede.server.errors import InvalidArgumentError
+from recede.server.parameters import CostConfig
+from recede.server.planners import (
+    IterationStats,
+    Planner,
+    PlanningProblem,
+    Trajectory,
+    planner_class,
+    planner_prefixes,
+    planner_settings,
+)
+from recede.server.registry import load_task
+from recede.server.rollout import RolloutEngine
+from recede.server.settings import AgentSettings, SettingsError, parse_settings
+from recede.server.spec import SelectionParameter
+from recede.server.state import State
+from recede.server.task import Rollout, Task
+
+HOME_KEYFRAME = "home"
+# Upper bound on physics steps one averaged GetAction may simulate.
+_MAX_AVERAGING_STEPS = 100_000
+
+
+def _normalise_settings(
+    settings: Mapping[str, float | Sequence[float]] | None,
+) -> dict[str, tuple[float, ...]]:
+    out = {}
+    for name, value in (settings or {}).items():
+        values = tuple(float(v) for v in np.atleast_1d(np.asarray(value, dtype=float)))
+        out[name] = values
+    return out
+
+
+def _array(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """Validates a state field: exactly ``prod(shape)`` finite numbers (flat or shaped)."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(f"{name}: expected numbers, got {type(value).__name__}") from None
+    size = int(np.prod(shape))
+    if a.size != size or (a.ndim > 1 and a.shape != shape):
+        raise InvalidArgumentError(
+            f"{name}: expected {size} values (shape {shape}), got shape {a.shape}"
+        )
+    bad = np.flatnonzero(~np.isfinite(a.ravel()))
+    if bad.size:
+        raise InvalidArgumentError(
+            f"{name}: values must be finite, got {a.ravel()[bad[0]]} at index {bad[0]}"
+        )
+    return a.reshape(shape)
+
+
+class Agent:
+    """A task, a planner and a plant state.
+
+    Args:
+        task: a :class:`Task` or a registered task name.
+        planner: planner name or MJPC index; defaults to the task's ``agent_planner``.
+        settings: overrides of the task's settings by full numeric name
+            (``{"sampling_trajectories": 32, "agent_horizon": 1.0, "task_risk": 0.5}``).
+        seed: seeds the planner's and the transition's random generators.
+        nthread: rollout threads (None chooses by timing; see :class:`RolloutEngine`).
+
+    Raises:
+        NotFoundError: unknown task or planner.
+        InvalidArgumentError: an unknown or invalid setting.
+    """
+
+    def __init__(
+        self,
+        task: Task | str,
+        *,
+        planner: str | int | None = None,
+        settings: Mapping[str, float | Sequence[float]] | None = None,
+        seed: int = 0,
+        nthread: int | None = None,
+    ):
+        self.task = load_task(task) if isinstance(task, str) else task
+        spec = self.task.spec
+        overrides = _normalise_settings(settings)
+        prefixes = ("agent_", "task_risk") + tuple(p + "_" for p in planner_prefixes())
+        for name in overrides:
+            if not name.startswith(prefixes):
+                raise InvalidArgumentError(
+                    f"unknown setting '{name}': overrides take agent_*, task_risk or a planner's "
+                    f"settings ({', '.join(p + '_*' for p in planner_prefixes())})"
+                )
+        try:
+            self.settings: AgentSettings = parse_settings(
+                AgentSettings, "agent", overrides, base=spec.agent
+            )
+            cls = planner_class(planner if planner is not None else self.settings.planner)
+            planner_config = planner_settings(cls, spec.planner_numerics, overrides)
+        except SettingsError as e:
+            raise InvalidArgumentError(str(e)) from None
+        defaults = CostConfig.defaults(spec)
+        if "task_risk" in overrides:
+            risk = overrides["task_risk"]
+            if len(risk) != 1 or not math.isfinite(risk[0]):
+                raise InvalidArgumentError(f"setting 'task_risk' takes one finite value, got {risk}")
+            defaults = CostConfig(defaults.weights, risk[0], defaults.params)
+        self._defaults = defaults
+        self._config = defaults
+
+        self.model = self.task.model
+        self._data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)
+        planner_rng, self._task_rng = (np.random.default_rng(s)
+                                       for s in np.random.SeedSequence(seed).spawn(2))
+        self.planning_model = copy.deepcopy(self.model)
+        self.planning_model.opt.timestep = self.settings.timestep
+        if self.settings.integrator >= 0:
+            self.planning_model.opt.integrator = self.settings.integrator
+        problem = PlanningProblem(
+            task=self.task,
+            model=self.planning_model,
+            engine=RolloutEngine(self.planning_model, nthread),
+            horizon_steps=self.settings.horizon_steps,
+            ctrl_lower=self.model.actuator_ctrlrange[:, 0].copy(),
+            ctrl_upper=self.model.actuator_ctrlrange[:, 1].copy(),
+        )
+        self.planner: Planner = cls(problem, planner_config, planner_rng)
+        self._lock = threading.RLock()  # plant data, state and config
+        self._plan_lock = threading.Lock()  # planner iterations
+        self._stats: IterationStats | None = None
+        self.reset()
+
+    # -- lifecycle ------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Resets the plant to the ``home`` keyframe (if any) and clears the plan.
+
+        Weights, parameters and mode are kept (as MJPC's Reset).
+        """
+        with self._plan_lock, self._lock:
+            key = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, HOME_KEYFRAME)
+            if key >= 0:
+                mujoco.mj_resetDataKeyframe(self.model, self._data, key)
+            else:
+                mujoco.mj_resetData(self.model, self._data)
+            mujoco.mj_forward(self.model, self._data)
+            initial = self._data.ctrl.copy() if key >= 0 and self.model.nu else None
+            self.planner.reset(initial)
+            self._stats = None
+            self._state = State.from_data(self._data)
+
+    def close(self) -> None:
+        """Releases the planner's threads."""
+        self.planner.close()
+
+    def __enter__(self) -> Agent:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- state ----------------------------------------------------------------------------------
+
+    @property
+    def state(self) -> State:
+        """The latest state snapshot."""
+        return self._state
+
+    def set_state(
+        self,
+        *,
+        time: float | None = None,
+        qpos: object = None,
+        qvel: object = None,
+        act: object = None,
+        mocap_pos: object = None,
+        mocap_quat: object = None,
+        userdata: object = None,
+    ) -> State:
+        """Sets any part of the state; then ``mj_forward`` and the task's transition run.
+
+        Every given field is validated before anything changes: a rejected call leaves the state
+        as it was. Mocap quaternions are normalised.
+
+        Returns:
+            The new state.
+
+        Raises:
+            InvalidArgumentError: naming the field, the expected and the received size, or a
+                non-finite value.
+        """
+        m = self.model
+        checked: dict[str, np.ndarray] = {}
+        for name, value, shape in (
+            ("qpos", qpos, (m.nq,)),
+            ("qvel", qvel, (m.nv,)),
+            ("act", act, (m.na,)),
+            ("mocap_pos", mocap_pos, (m.nmocap, 3)),
+            ("mocap_quat", mocap_quat, (m.nmocap, 4)),
+            ("userdata", userdata, (m.nuserdata,)),
+        ):
+            if value is not None:
+                checked[name] = _array(name, value, shape)
+        if "mocap_quat" in checked:
+            q = checked["mocap_quat"]
+            norms = np.linalg.norm(q, axis=1)
+            if np.any(norms == 0.0):
+                raise InvalidArgumentError("mocap_quat: quaternions must be non-zero")
+            checked["mocap_quat"] = q / norms[:, None]
+        if time is not None:
+            time = float(time)
+            if not math.isfinite(time):
+                raise InvalidArgumentError(f"time: must be finite, got {time}")
+        with self._lock:
+            d = self._data
+            if time is not None:
+                d.time = time
+            for name, value in checked.items():
+                getattr(d, name)[:] = value
+            mujoco.mj_forward(m, d)
+            self._transition()
+            self._state = State.from_data(d)
+            return self._state
+
+    def _transition(self) -> None:
+        """Runs the task's transition on the forwarded plant data (holding the lock)."""
+        params = self._config.params
+        mode = self.task.transition(self.model, self._data, params, self._task_rng)
+        if mode != params.mode_index:
+            self._config = self._config.with_mode(self.task.spec, int(mode))
+
+    # -- planning and actions -------------------------------------------------------------------
+
+    def planner_step(self, iterations: int = 1) -> IterationStats:
+        """Runs planner iterations from the latest state and cost snapshot.
+
+        Args:
+            iterations: how many (>= 1).
+
+        Returns:
+            The last iteration's statistics.
+        """
+        if isinstance(iterations, bool) or int(iterations) != iterations or iterations < 1:
+            raise InvalidArgumentError(f"iterations: expected an integer >= 1, got {iterations}")
+        with self._plan_lock:
+            for _ in range(int(iterations)):
+                stats = self.planner.optimize(self._state, self._config)
+            self._stats = stats
+            return stats
+
+    @property
+    def stats(self) -> IterationStats | None:
+        """Statistics of the last planning iteration (None before the first)."""
+        return self._stats
+
+    def get_action(
+        self,
+        time: float | None = None,
+        averaging_duration: float = 0.0,
+        nominal_action: bool = False,
+        use_previous_policy: bool = False,
+    ) -> np.ndarray:
+        """The policy's action; never waits for a running planner iteration.
+
+        Args:
+            time: absolute time (s); defaults to the state's time.
+            averaging_duration: if > 0, the mean action over ``[time, time + duration)`` at the
+                plant's timestep, simulating the plant from the current state for feedback
+                policies (the state is not changed).
+            nominal_action: ignore state feedback (the open-loop plan).
+            use_previous_policy: use the policy from before the last iteration.
+
+        Returns:
+            ``(nu,)`` the action, within the control range.
+        """
+        state = self._state
+        t = state.time if time is None else float(time)
+        duration = float(averaging_duration)
+        if not math.isfinite(t):
+            raise InvalidArgumentError(f"time: must be finite, got {t}")
+        if not (math.isfinite(duration) and duration >= 0.0):
+            raise InvalidArgumentError(
+                f"averaging_duration: must be finite and >= 0, got {duration}"
+            )
+        policy = self.planner.previous_policy if use_previous_policy else self.planner.policy
+        if duration == 0.0:
+            return policy.action(t, None if nominal_action else state)
+        dt = self.model.opt.timestep
+        steps = max(1, math.ceil(duration / dt - 1e-9))
+        if steps > _MAX_AVERAGING_STEPS:
+            raise InvalidArgumentError(
+                f"averaging_duration: at most {_MAX_AVERAGING_STEPS * dt:g} s "
+                f"({_MAX_AVERAGING_STEPS} plant steps), got {duration}"
+            )
+        if nominal_action or not policy.uses_state:
+            return policy.actions(t + np.arange(steps) * dt).mean(axis=0)
+        return self._averaged_feedback_action(policy, state, t, steps)
+
+    def _averaged_feedback_action(self, policy, state: State, t: float, steps: int) -> np.ndarray:
+        # Closed-loop simulation of a feedback policy on scratch data (an API call, not a
+        # planner's inner loop). Transitions are not run, as in MJPC.
+        with self._lock:
+            d = self._scratch
+            mujoco.mj_resetData(self.model, d)
+            state.to_data(d)
+            d.time = t
+            total = np.zeros(self.model.nu)
+            for _ in range(steps):
+                a = policy.action(d.time, State.from_data(d))
+                total += a
+                d.ctrl[:] = a
+                mujoco.mj_step(self.model, d)
+            return total / steps
+
+    def step(self, use_previous_policy: bool = False) -> State:
+        """Advances the plant one physics step: transition, action from the policy, ``mj_step``.
+
+        Args:
+            use_previous_policy: act with the policy from before the last iteration (to simulate
+                planning delay).
+
+        Returns:
+            The new state.
+        """
+        with self._lock:
+            m, d = self.model, self._data
+            mujoco.mj_forward(m, d)
+            self._transition()
+            policy = self.planner.previous_policy if use_previous_policy else self.planner.policy
+            state = State.from_data(d) if policy.uses_state else None
+            d.ctrl[:] = policy.action(d.time, state)
+            mujoco.mj_step(m, d)
+            self._state = State.from_data(d)
+            return self._state
+
+    def best_trajectory(self) -> Trajectory | None:
+        """The latest plan's predicted trajectory (None before the first iteration)."""
+        return self.planner.best_trajectory()
+
+    # -- costs ----------------------------------------------------------------------------------
+
+    def residuals(self) -> dict[str, np.ndarray]:
+        """Each cost term's residual at the current state and last action."""
+        with self._lock:
+            mujoco.mj_forward(self.model, self._data)
+            rollout = Rollout.from_data(self.model, self._data)
+            config = self._config
+        r = self.task.residuals(rollout, config.params)[0, 0]
+        return {t.name: r[t.slice].copy() for t in self.task.spec.terms}
+
+    def cost_term_values(self) -> dict[str, float]:
+        """Each term's unweighted norm at the current state (as MJPC's GetCostValuesAndWeights)."""
+        r = np.concatenate(list(self.residuals().values()))
+        values = term_values(self.task.spec.terms, r)
+        return {t.name: float(v) for t, v in zip(self.task.spec.terms, values)}
+
+    def total_cost(self) -> float:
+        """``sum_i w_i n_i`` at the current state (no risk transform)."""
+        values = self.cost_term_values()
+        return float(sum(w * values[n] for n, w in self.cost_weights.items()))
+
+    @property
+    def cost_weights(self) -> dict[str, float]:
+        """Current weight of each term."""
+        return {t.name: float(w) for t, w in zip(self.task.spec.terms, self._config.weights)}
+
+    def set_cost_weights(self, weights: Mapping[str, float], reset_to_defaults: bool = False) -> None:
+        """Changes weights; with ``reset_to_defaults`` the others return to the task's defaults.
+
+        Raises:
+            NotFoundError: an unknown term (nothing changes).
+            InvalidArgumentError: a negative or non-finite weight (nothing changes).
+        """
+        with self._lock:
+            base = self._config
+            if reset_to_defaults:
+                base = CostConfig(self._defaults.weights, base.risk, base.params)
+            self._config = base.with_weights(self.task.spec, weights)
+
+    @property
+    def config(self) -> CostConfig:
+        """The current cost snapshot."""
+        return self._config
+
+    def task_parameters(self) -> dict[str, float | str]:
+        """Current task parameters: numbers, or the chosen option's name for selections."""
+        out: dict[str, float | str] = {}
+        params = self._config.params
+        for p in self.task.spec.parameters:
+            out[p.name] = p.options[params[p.name]] if isinstance(p, SelectionParameter) else (
+                float(params[p.name])
+            )
+        return out
+
+    def set_task_parameters(self, parameters: Mapping[str, float | int | str]) -> None:
+        """Changes task parameters (numbers, or option names/indices for selections).
+
+        Raises:
+            NotFoundError, InvalidArgumentError, OutOfRangeError: nothing changes.
+        """
+        with self._lock:
+            self._config = self._config.with_parameters(self.task.spec, parameters)
+
+    @property
+    def mode(self) -> str:
+        """The current mode's name."""
+        return self._config.params.mode
+
+    @property
+    def modes(self) -> tuple[str, ...]:
+        """All mode names."""
+        return self.task.spec.modes
+
+    def set_mode(self, mode: str | int) -> None:
+        """Switches mode by exact name or index.
+
+        Raises:
+            NotFoundError: listing the modes.
+        """
+        with self._lock:
+            self._config = self._config.with_mode(self.task.spec, mode)

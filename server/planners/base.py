@@ -1,0 +1,171 @@
+"""The planner seam: one small interface every planner implements.
+
+A planner is one class in one file under ``planners/``. It is built from a
+:class:`PlanningProblem` (what to plan: task, planning model, horizon, rollout engine), its
+settings (a frozen dataclass parsed from the task's ``<prefix>_*`` numerics) and a seeded
+``np.random.Generator``. It implements
+
+* ``reset(initial_action=None)``: forget the plan;
+* ``optimize(start, config) -> IterationStats``: one planning iteration from a start state under a
+  cost snapshot, which publishes a new policy;
+* ``best_trajectory() -> Trajectory | None``: the plan's predicted trajectory.
+
+Policies are immutable: a new iteration publishes a new object, so reading an action never waits
+for an iteration and the previous policy stays exactly as it was.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import mujoco
+import numpy as np
+
+if TYPE_CHECKING:
+    from recede.server.parameters import CostConfig
+    from recede.server.rollout import RolloutEngine
+    from recede.server.state import State
+    from recede.server.task import Task
+
+
+@dataclass(frozen=True)
+class PlanningProblem:
+    """What a planner plans with. Immutable; rebuilt when the horizon or model changes.
+
+    Attributes:
+        task: the task (residual and cost terms).
+        model: the planning model (``agent_timestep`` and ``agent_integrator`` applied).
+        engine: the rollout engine over ``model``.
+        horizon_steps: knots ``T`` per trajectory.
+        ctrl_lower: ``(nu,)`` lower action bounds.
+        ctrl_upper: ``(nu,)`` upper action bounds.
+    """
+
+    task: Task
+    model: mujoco.MjModel
+    engine: RolloutEngine
+    horizon_steps: int
+    ctrl_lower: np.ndarray
+    ctrl_upper: np.ndarray
+
+    @property
+    def timestep(self) -> float:
+        """Planning timestep (s)."""
+        return float(self.model.opt.timestep)
+
+    @property
+    def duration(self) -> float:
+        """Time spanned by the knots, ``(T - 1) * timestep`` (s)."""
+        return (self.horizon_steps - 1) * self.timestep
+
+
+class Policy(Protocol):
+    """A published plan: actions as a function of time (and, for feedback policies, state)."""
+
+    #: Whether :meth:`action` reads ``state`` (feedback); False for open-loop plans.
+    uses_state: bool
+
+    def action(self, time: float, state: State | None = None) -> np.ndarray:
+        """``(nu,)`` the action at an absolute time, clamped to the control range."""
+
+    def actions(self, times: np.ndarray) -> np.ndarray:
+        """``(K, nu)`` open-loop (nominal) actions at ``(K,)`` times."""
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A planned trajectory: the plan's rollout from the start state. Arrays are copies.
+
+    Attributes:
+        times: ``(T,)`` knot times (s).
+        states: ``(T, nq + nv + na)`` knot states.
+        actions: ``(T - 1, nu)`` actions between knots.
+        costs: ``(T,)`` risk-transformed stage costs.
+        term_values: ``(T, M)`` unweighted term values.
+        traces: ``(T, ntrace, 3)`` trace-sensor positions (m).
+        total_return: mean of ``costs``.
+    """
+
+    times: np.ndarray
+    states: np.ndarray
+    actions: np.ndarray
+    costs: np.ndarray
+    term_values: np.ndarray
+    traces: np.ndarray
+    total_return: float
+
+
+@dataclass(frozen=True)
+class IterationStats:
+    """What one planning iteration did.
+
+    Attributes:
+        iteration: 1-based count of iterations since reset.
+        best_return: total return of the published plan.
+        nominal_return: total return of the previous plan resampled at the start time.
+        improvement: ``max(nominal_return - best_return, 0)``.
+        winner: index of the winning candidate (0 = the nominal).
+        failed: number of failed candidate rollouts.
+        rollouts: candidate rollouts run.
+        rollout_seconds: wall time in physics.
+        total_seconds: wall time of the whole iteration.
+    """
+
+    iteration: int
+    best_return: float
+    nominal_return: float
+    improvement: float
+    winner: int
+    failed: int
+    rollouts: int
+    rollout_seconds: float
+    total_seconds: float
+
+
+class Planner(abc.ABC):
+    """Base class of planners.
+
+    Class attributes:
+        name: registry name (``"sampling"``).
+        index: MJPC's ``agent_planner`` index.
+        prefix: settings prefix in MJCF numerics.
+        settings_type: the frozen settings dataclass.
+    """
+
+    name: ClassVar[str]
+    index: ClassVar[int]
+    prefix: ClassVar[str]
+    settings_type: ClassVar[type]
+
+    def __init__(self, problem: PlanningProblem, settings: Any, rng: np.random.Generator):
+        self.problem = problem
+        self.settings = settings
+        self.rng = rng
+
+    @abc.abstractmethod
+    def reset(self, initial_action: np.ndarray | None = None) -> None:
+        """Forgets the plan; the next actions are ``initial_action`` (or zeros, clamped)."""
+
+    @abc.abstractmethod
+    def optimize(self, start: State, config: CostConfig) -> IterationStats:
+        """Runs one planning iteration from ``start`` and publishes the improved policy."""
+
+    @property
+    @abc.abstractmethod
+    def policy(self) -> Policy:
+        """The latest published policy."""
+
+    @property
+    @abc.abstractmethod
+    def previous_policy(self) -> Policy:
+        """The policy published before the latest (for simulated planning delay)."""
+
+    @abc.abstractmethod
+    def best_trajectory(self) -> Trajectory | None:
+        """The published plan's trajectory (None before the first iteration)."""
+
+    def close(self) -> None:
+        """Releases threads and buffers."""
+        self.problem.engine.close()

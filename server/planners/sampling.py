@@ -1,0 +1,157 @@
+"""Predictive sampling: random search around the nominal plan (MJPC's "Sampling" planner).
+
+Each iteration resamples the current plan at the current time onto ``S`` spline nodes (the
+nominal), draws ``N - 1`` candidates by adding Gaussian noise to every node and actuator, with
+standard deviation ``exploration * (hi - lo) / 2`` (relative to half the control range), clamps
+them, rolls all ``N`` out in one batch and publishes the candidate with the lowest total return.
+Candidate 0 is the unperturbed nominal, so the plan never gets worse under a fixed cost and state.
+With a second exploration value, each candidate uses it with probability 0.2 instead of the first.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass
+
+import numpy as np
+
+from recede.server.cost import evaluate
+from recede.server.parameters import CostConfig
+from recede.server.planners.base import IterationStats, Planner, PlanningProblem, Trajectory
+from recede.server.settings import setting
+from recede.server.spline import Interpolation, SplinePolicy, interpolation_matrix, node_times
+from recede.server.state import State
+
+# Probability that a candidate uses the second exploration value (MJPC's choice).
+_SECOND_EXPLORATION_PROBABILITY = 0.2
+
+
+@dataclass(frozen=True)
+class SamplingSettings:
+    """The ``sampling_*`` settings."""
+
+    trajectories: int = setting(
+        10, kind=int, lower=1, upper=4096, doc="candidate rollouts per iteration (N)"
+    )
+    spline_points: int = setting(
+        10, kind=int, lower=1, upper=512, doc="spline nodes of the plan (S)"
+    )
+    exploration: tuple = setting(
+        (0.1, 0.0), kind=tuple, lower=0.0, count=(1, 2),
+        doc="noise std relative to half the control range; optional second std (p = 0.2)",
+    )
+    representation: int = setting(
+        2, kind=int, choices={0: "zero", 1: "linear", 2: "cubic"}, doc="spline interpolation"
+    )
+
+
+class SamplingPlanner(Planner):
+    """Predictive sampling over a spline of actions."""
+
+    name = "sampling"
+    index = 0
+    prefix = "sampling"
+    settings_type = SamplingSettings
+
+    def __init__(self, problem: PlanningProblem, settings: SamplingSettings, rng: np.random.Generator):
+        super().__init__(problem, settings, rng)
+        self._iteration = 0
+        self._best: Trajectory | None = None
+        self.reset()
+
+    def _empty_policy(self, initial_action: np.ndarray | None, time: float = 0.0) -> SplinePolicy:
+        p = self.problem
+        if initial_action is None:
+            return SplinePolicy([], np.zeros((0, p.model.nu)), self.settings.representation,
+                                p.ctrl_lower, p.ctrl_upper)
+        return SplinePolicy([time], np.asarray(initial_action, float)[None],
+                            self.settings.representation, p.ctrl_lower, p.ctrl_upper)
+
+    def reset(self, initial_action: np.ndarray | None = None) -> None:
+        self._policy = self._empty_policy(initial_action)
+        self._previous = self._policy
+        self._iteration = 0
+        self._best = None
+
+    @property
+    def policy(self) -> SplinePolicy:
+        return self._policy
+
+    @property
+    def previous_policy(self) -> SplinePolicy:
+        return self._previous
+
+    def best_trajectory(self) -> Trajectory | None:
+        return self._best
+
+    def optimize(self, start: State, config: CostConfig) -> IterationStats:
+        t_begin = _time.perf_counter()
+        p, s = self.problem, self.settings
+        lo, hi = p.ctrl_lower, p.ctrl_upper
+        N, S, T = s.trajectories, s.spline_points, p.horizon_steps
+        kind = Interpolation(s.representation)
+
+        # 1. The nominal: the current plan resampled onto fresh nodes from the start time.
+        nodes = node_times(start.time, p.duration, S, kind)
+        nominal = self._policy.actions(nodes)  # (S, nu), clamped
+
+        # 2. Candidates: nominal plus noise relative to half the control range.
+        std = np.full(N, s.exploration[0])
+        if len(s.exploration) > 1 and s.exploration[1] > 0.0:
+            second = self.rng.random(N) < _SECOND_EXPLORATION_PROBABILITY
+            std = np.where(second, s.exploration[1], std)
+        std[0] = 0.0
+        noise = self.rng.standard_normal((N, S, p.model.nu))
+        values = nominal + noise * (std[:, None, None] * (0.5 * (hi - lo)))
+        np.clip(values, lo, hi, out=values)
+        values[0] = nominal
+
+        # 3. Actions at the knots; the terminal knot repeats the last action (as MJPC).
+        knot_times = start.time + np.arange(T) * p.timestep
+        W = interpolation_matrix(nodes, knot_times[:-1], kind)  # (T-1, S)
+        actions = np.empty((N, T, p.model.nu))
+        np.matmul(W, values, out=actions[:, :-1])
+        np.clip(actions[:, :-1], lo, hi, out=actions[:, :-1])
+        actions[:, -1] = actions[:, -2]
+
+        # 4. Roll out, score, pick the best; failed rollouts score inf.
+        t_roll = _time.perf_counter()
+        rollout, failed = p.engine.rollout(start, actions)
+        rollout_seconds = _time.perf_counter() - t_roll
+        residual = p.task.residuals(rollout, config.params)
+        ev = evaluate(p.task.spec.terms, config.weights, config.risk, residual, failed)
+        winner = int(np.argmin(ev.returns))
+        nfailed = int(ev.failed.sum())
+
+        if np.isfinite(ev.returns[winner]):
+            self._previous = self._policy
+            self._policy = SplinePolicy(nodes, values[winner], kind, lo, hi)
+            traces = np.stack(
+                [rollout.sensordata[winner, :, tr.adr:tr.adr + 3] for tr in p.task.spec.traces],
+                axis=1,
+            ) if p.task.spec.traces else np.zeros((T, 0, 3))
+            self._best = Trajectory(
+                times=rollout.time[winner].copy(),
+                states=np.concatenate(
+                    [rollout.qpos[winner], rollout.qvel[winner], rollout.act[winner]], axis=-1
+                ),
+                actions=actions[winner, :-1].copy(),
+                costs=ev.costs[winner].copy(),
+                term_values=ev.term_values[winner].copy(),
+                traces=traces,
+                total_return=float(ev.returns[winner]),
+            )
+        # else: every candidate failed; keep the current plan.
+        self._iteration += 1
+        best, nominal_return = float(ev.returns[winner]), float(ev.returns[0])
+        return IterationStats(
+            iteration=self._iteration,
+            best_return=best,
+            nominal_return=nominal_return,
+            improvement=max(nominal_return - best, 0.0) if np.isfinite(nominal_return) else 0.0,
+            winner=winner,
+            failed=nfailed,
+            rollouts=N,
+            rollout_seconds=rollout_seconds,
+            total_seconds=_time.perf_counter() - t_begin,
+        )

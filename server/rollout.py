@@ -1,0 +1,185 @@
+"""Batched rollouts in MuJoCo's C code, with the residual-ready time alignment.
+
+``mujoco.rollout`` records ``state[:, k] = x_{k+1}`` (after step ``k``) and
+``sensordata[:, k]`` at ``(x_k, u_k)`` (inside step ``k``'s forward pass). To give a residual
+``T`` knots whose state, action and sensors line up, an engine call runs ``T`` physics steps with
+actions ``u_0 .. u_{T-1}`` and returns knots ``x_0 .. x_{T-1}``: the start state followed by
+``state[:, :-1]``. The last step only serves the terminal knot's sensors (its resulting state is
+not used). Mocap poses and userdata enter every step through the control spec, because rollouts
+otherwise start from the model's defaults.
+
+A rollout that diverges is detected by its time stopping short (MuJoCo then repeats its last
+state) or by non-finite values; it is reported in ``failed`` and never raises.
+"""
+
+from __future__ import annotations
+
+import os
+import time as _time
+
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from recede.server.state import FULLPHYSICS, State, state_offsets
+from recede.server.task import Rollout, sensor_slices
+
+_S = mujoco.mjtState
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+class RolloutEngine:
+    """Rolls out batches of action sequences from one start state.
+
+    Holds persistent thread pools and output buffers, so a call allocates nothing large. With
+    ``nthread=None`` the engine times one thread against all CPUs on the first batch of each shape
+    and keeps the faster (results are bit-identical either way: on small models one thread wins,
+    because handing chunks to a pool costs more than it saves).
+
+    Not thread-safe: use one engine per planner.
+
+    Args:
+        model: the planning model.
+        nthread: 0 for the calling thread, N for a pool of N threads, None to choose by timing.
+    """
+
+    def __init__(self, model: mujoco.MjModel, nthread: int | None = None):
+        self.model = model
+        self._ncpu = available_cpus()
+        self._fixed_threads = nthread
+        self._threads_for_shape: dict[tuple[int, int], int] = {}
+        self._pools: dict[int, mj_rollout.Rollout] = {}
+        self._datas = [mujoco.MjData(model) for _ in range(max(self._ncpu, nthread or 0, 1))]
+        self._scratch = mujoco.MjData(model)
+        self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
+        self._sensor_slices = sensor_slices(model)
+
+        spec = int(_S.mjSTATE_CTRL)
+        if model.nmocap:
+            spec |= int(_S.mjSTATE_MOCAP_POS | _S.mjSTATE_MOCAP_QUAT)
+        if model.nuserdata:
+            spec |= int(_S.mjSTATE_USERDATA)
+        self._control_spec = spec
+        self._control_offsets = state_offsets(model, spec)
+        self._ncontrol = mujoco.mj_stateSize(model, spec)
+        offsets = state_offsets(model, int(FULLPHYSICS))
+        self._time = offsets[int(_S.mjSTATE_TIME)].start
+        self._qpos = offsets[int(_S.mjSTATE_QPOS)]
+        self._qvel = offsets[int(_S.mjSTATE_QVEL)]
+        self._act = offsets[int(_S.mjSTATE_ACT)]
+        self.nstate = mujoco.mj_stateSize(model, FULLPHYSICS)
+
+    @property
+    def threads(self) -> dict[tuple[int, int], int]:
+        """The thread count chosen for each ``(B, T)`` seen so far."""
+        return dict(self._threads_for_shape)
+
+    def close(self) -> None:
+        """Shuts down the thread pools."""
+        for pool in self._pools.values():
+            pool.close()
+        self._pools.clear()
+
+    def _pool(self, nthread: int) -> mj_rollout.Rollout:
+        if nthread not in self._pools:
+            self._pools[nthread] = mj_rollout.Rollout(nthread=nthread)
+        return self._pools[nthread]
+
+    def _buffers_for(self, B: int, T: int) -> tuple[np.ndarray, ...]:
+        if (B, T) not in self._buffers:
+            m = self.model
+            self._buffers[(B, T)] = (
+                np.zeros((B, T, self._ncontrol)),  # control input
+                np.zeros((B, T, self.nstate)),  # rollout state output
+                np.zeros((B, T, m.nsensordata)),  # rollout sensordata output
+                np.zeros((B, T, self.nstate)),  # knot states
+                np.zeros((B, self.nstate)),  # start states (the fast path does not broadcast)
+                [m] * B,  # one model per rollout, as the fast path expects
+            )
+        return self._buffers[(B, T)]
+
+    def _run(self, nthread: int, x0: np.ndarray, control: np.ndarray, out: tuple) -> None:
+        state, sensordata, models = out
+        self._pool(nthread).rollout(
+            models,
+            self._datas[: max(nthread, 1)],
+            x0,
+            control,
+            control_spec=self._control_spec,
+            skip_checks=True,
+            nstep=control.shape[1],
+            state=state,
+            sensordata=sensordata,
+        )
+
+    def _choose_threads(self, B: int, T: int, x0: np.ndarray, control: np.ndarray, out) -> int:
+        if self._fixed_threads is not None:
+            return self._fixed_threads
+        if (B, T) not in self._threads_for_shape:
+            choice = 0
+            if self._ncpu > 1 and B > 1:
+                best = {}
+                for _ in range(3):
+                    for n in (0, self._ncpu):
+                        t0 = _time.perf_counter()
+                        self._run(n, x0, control, out)
+                        dt = _time.perf_counter() - t0
+                        best[n] = min(best.get(n, np.inf), dt)
+                choice = min(best, key=best.get)
+            self._threads_for_shape[(B, T)] = choice
+        return self._threads_for_shape[(B, T)]
+
+    def rollout(self, start: State, actions: np.ndarray) -> tuple[Rollout, np.ndarray]:
+        """Rolls out ``B`` action sequences of ``T`` knots from ``start``.
+
+        Args:
+            start: the start state (time, qpos, qvel, act, mocap, userdata).
+            actions: ``(B, T, nu)`` the action at each knot.
+
+        Returns:
+            ``(rollout, failed)``: the knots as a :class:`Rollout` whose arrays are views into
+            buffers reused by the next call, and ``(B,)`` booleans marking diverged rollouts.
+        """
+        m = self.model
+        B, T, _ = actions.shape
+        control, state_out, sensor_out, knots, x0, models = self._buffers_for(B, T)
+        offs = self._control_offsets
+        control[..., offs[int(_S.mjSTATE_CTRL)]] = actions
+        if m.nmocap:
+            control[..., offs[int(_S.mjSTATE_MOCAP_POS)]] = start.mocap_pos.ravel()
+            control[..., offs[int(_S.mjSTATE_MOCAP_QUAT)]] = start.mocap_quat.ravel()
+        if m.nuserdata:
+            control[..., offs[int(_S.mjSTATE_USERDATA)]] = start.userdata
+        x0[:] = start.physics_vector(m, self._scratch)
+        out = (state_out, sensor_out, models)
+        nthread = self._choose_threads(B, T, x0, control, out)
+        self._run(nthread, x0, control, out)
+
+        knots[:, 0] = x0[0]
+        knots[:, 1:] = state_out[:, :-1]
+        # Diverged rollouts stop their clock: the final time falls short of T steps.
+        expected_end = start.time + T * m.opt.timestep
+        failed = np.abs(state_out[:, -1, self._time] - expected_end) > 0.5 * m.opt.timestep
+        failed |= ~np.isfinite(state_out).all(axis=(1, 2))
+        failed |= ~np.isfinite(sensor_out).all(axis=(1, 2))
+
+        rollout = Rollout(
+            time=knots[..., self._time],
+            qpos=knots[..., self._qpos],
+            qvel=knots[..., self._qvel],
+            act=knots[..., self._act],
+            ctrl=control[..., offs[int(_S.mjSTATE_CTRL)]],
+            sensordata=sensor_out,
+            mocap_pos=np.broadcast_to(start.mocap_pos, (B, T) + start.mocap_pos.shape),
+            mocap_quat=np.broadcast_to(start.mocap_quat, (B, T) + start.mocap_quat.shape),
+            userdata=np.broadcast_to(start.userdata, (B, T) + start.userdata.shape),
+            sensor_slices=self._sensor_slices,
+        )
+        return rollout, failed

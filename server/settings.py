@@ -1,0 +1,153 @@
+"""Settings read from MJCF ``<custom><numeric>`` elements into frozen dataclasses.
+
+A settings class is a frozen dataclass whose fields are declared with :func:`setting`. Its numerics
+are named ``<prefix>_<field>`` (``agent_horizon``, ``sampling_trajectories``). :func:`parse_settings`
+turns the numerics of one prefix into an instance, rejecting unknown names (a typo must not pass
+silently), wrong value counts and out-of-range values with an error that names the setting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+class SettingsError(ValueError):
+    """A setting is unknown, malformed or out of range."""
+
+
+def setting(
+    default: Any,
+    *,
+    doc: str,
+    kind: type = float,
+    lower: float | None = None,
+    upper: float | None = None,
+    lower_open: bool = False,
+    choices: Mapping[int, str] | None = None,
+    count: tuple[int, int] = (1, 1),
+) -> Any:
+    """Declares one setting field.
+
+    Args:
+        default: value when the MJCF does not set it.
+        doc: one line for ``--help`` and docs, with units.
+        kind: ``int``, ``float``, ``bool`` or ``tuple`` (several floats).
+        lower: smallest allowed value (inclusive unless ``lower_open``).
+        upper: largest allowed value (inclusive).
+        lower_open: whether ``lower`` itself is excluded.
+        choices: for enumerations: allowed integer values and their names.
+        count: (min, max) number of values in ``data`` (tuples only).
+
+    Returns:
+        A dataclass field carrying the declaration in its metadata.
+    """
+    meta = dict(
+        doc=doc, kind=kind, lower=lower, upper=upper, lower_open=lower_open, choices=choices,
+        count=count,
+    )
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def describe(cls: type) -> list[tuple[str, Any, str]]:
+    """Lists ``(name, default, doc)`` for every setting of a settings class."""
+    return [(f.name, f.default, f.metadata["doc"]) for f in dataclasses.fields(cls)]
+
+
+def _convert(name: str, values: Sequence[float], meta: Mapping[str, Any]) -> Any:
+    kind = meta["kind"]
+    lo_count, hi_count = meta["count"]
+    if not lo_count <= len(values) <= hi_count:
+        expected = str(lo_count) if lo_count == hi_count else f"{lo_count} to {hi_count}"
+        raise SettingsError(f"setting '{name}' takes {expected} value(s), got {len(values)}")
+    for v in values:
+        if not math.isfinite(v):
+            raise SettingsError(f"setting '{name}' must be finite, got {v}")
+    out: list[Any] = []
+    for v in values:
+        if kind in (int, bool) and v != int(v):
+            raise SettingsError(f"setting '{name}' must be an integer, got {v}")
+        lower, upper = meta["lower"], meta["upper"]
+        if lower is not None and (v < lower or (meta["lower_open"] and v == lower)):
+            bound = f"> {lower}" if meta["lower_open"] else f">= {lower}"
+            raise SettingsError(f"setting '{name}' must be {bound}, got {v}")
+        if upper is not None and v > upper:
+            raise SettingsError(f"setting '{name}' must be <= {upper}, got {v}")
+        choices = meta["choices"]
+        if choices is not None and int(v) not in choices:
+            options = ", ".join(f"{k} ({label})" for k, label in choices.items())
+            raise SettingsError(f"setting '{name}' must be one of {options}; got {v}")
+        out.append(int(v) if kind is int else bool(v) if kind is bool else float(v))
+    return tuple(out) if kind is tuple else out[0]
+
+
+def parse_settings(
+    cls: type[T], prefix: str, numerics: Mapping[str, Sequence[float]], base: T | None = None
+) -> T:
+    """Builds a settings object from the numerics of one prefix.
+
+    Args:
+        cls: the settings dataclass.
+        prefix: the numeric-name prefix without its underscore (``"sampling"``).
+        numerics: full numeric names (``"sampling_trajectories"``) to their values; names
+            without this prefix are ignored.
+        base: values to start from (defaults of ``cls`` if None).
+
+    Returns:
+        A new ``cls`` instance.
+
+    Raises:
+        SettingsError: for an unknown name under the prefix, or a bad value.
+    """
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    changes: dict[str, Any] = {}
+    head = prefix + "_"
+    for full, values in numerics.items():
+        if not full.startswith(head):
+            continue
+        key = full[len(head):]
+        if key not in fields:
+            known = ", ".join(head + k for k in fields)
+            raise SettingsError(f"unknown setting '{full}'; known '{head}*' settings: {known}")
+        changes[key] = _convert(full, list(values), fields[key].metadata)
+    start = base if base is not None else cls()
+    return dataclasses.replace(start, **changes)
+
+
+def to_numerics(obj: Any, prefix: str) -> dict[str, tuple[float, ...]]:
+    """The inverse of :func:`parse_settings`: full names to numeric values."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        out[f"{prefix}_{f.name}"] = tuple(float(x) for x in v) if isinstance(v, tuple) else (
+            float(v),
+        )
+    return out
+
+
+INTEGRATORS = {0: "Euler", 1: "RK4", 2: "implicit", 3: "implicitfast"}
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSettings:
+    """The ``agent_*`` settings: what is planned, over which horizon, with which model."""
+
+    planner: int = setting(0, kind=int, lower=0, doc="planner index (0 sampling, as MJPC's list)")
+    horizon: float = setting(0.5, lower=0.0, lower_open=True, doc="planning horizon (s)")
+    timestep: float = setting(
+        0.01, lower=0.0, lower_open=True, doc="timestep of the planning model (s)"
+    )
+    integrator: int = setting(
+        -1, kind=int, choices={-1: "the model's", **INTEGRATORS},
+        doc="integrator of the planning model (-1 keeps the model's)",
+    )
+
+    @property
+    def horizon_steps(self) -> int:
+        """Number of knots ``T``: ``int(horizon / timestep + 1)``, clamped to ``[2, 512]``."""
+        # The small epsilon makes e.g. 0.3 / 0.1 count 4 knots, not 3 (float round-off).
+        return int(min(max(self.horizon / self.timestep + 1.0 + 1e-9, 2), 512))

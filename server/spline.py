@@ -1,0 +1,146 @@
+"""Time splines for action plans: zero-order, linear and cubic Hermite interpolation.
+
+Interpolation is linear in the node values, so it is written as a matrix ``W`` with
+``actions(times) = W @ values``: built once per iteration from the node and query times, then
+applied to every candidate of a batch with one ``einsum``. The same matrix is the exact mapping
+from spline parameters to per-step actions that gradient-based planners need.
+
+Semantics follow MJPC's ``TimeSpline``: times before the first node take the first node's value
+and times at or after the last take the last's (constant extrapolation); cubic slopes are finite
+differences, one-sided at the ends and the mean of the two neighbouring slopes inside.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import numpy as np
+
+
+class Interpolation(enum.IntEnum):
+    """Spline representations, numbered as MJPC's ``*_representation`` settings."""
+
+    ZERO = 0
+    LINEAR = 1
+    CUBIC = 2
+
+
+def interpolation_matrix(
+    node_times: np.ndarray, query_times: np.ndarray, kind: Interpolation | int
+) -> np.ndarray:
+    """The matrix that maps node values to values at query times.
+
+    Args:
+        node_times: ``(S,)`` strictly increasing node times.
+        query_times: ``(K,)`` times to evaluate at.
+        kind: the interpolation.
+
+    Returns:
+        ``(K, S)`` weights ``W``; ``values_at(query) = W @ node_values``.
+    """
+    kind = Interpolation(kind)
+    t = np.asarray(node_times, dtype=float)
+    q = np.asarray(query_times, dtype=float)
+    S, K = t.shape[0], q.shape[0]
+    W = np.zeros((K, S))
+    if S == 0:
+        return W
+    if S == 1:
+        W[:, 0] = 1.0
+        return W
+    rows = np.arange(K)
+    # Index of the last node at or before each query, clamped into [0, S-2] for the segment.
+    lower = np.searchsorted(t, q, side="right") - 1
+    before, after = q < t[0], q >= t[-1]
+    if kind is Interpolation.ZERO:
+        W[rows, np.clip(lower, 0, S - 1)] = 1.0
+        return W
+    i = np.clip(lower, 0, S - 2)
+    span = t[i + 1] - t[i]
+    s = np.clip((q - t[i]) / span, 0.0, 1.0)
+    s = np.where(before, 0.0, np.where(after, 1.0, s))
+    if kind is Interpolation.LINEAR:
+        W[rows, i] += 1.0 - s
+        W[rows, i + 1] += s
+        return W
+    # Cubic Hermite: p(s) = h00 p_i + h10 span m_i + h01 p_{i+1} + h11 span m_{i+1}, slopes m = D p.
+    s2, s3 = s * s, s * s * s
+    h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
+    h01, h11 = -2 * s3 + 3 * s2, s3 - s2
+    W[rows, i] += h00
+    W[rows, i + 1] += h01
+    D = slope_matrix(t)
+    W += (h10 * span)[:, None] * D[i] + (h11 * span)[:, None] * D[i + 1]
+    return W
+
+
+def slope_matrix(node_times: np.ndarray) -> np.ndarray:
+    """``(S, S)`` matrix ``D`` with finite-difference slopes ``m = D @ values`` (S >= 2)."""
+    t = np.asarray(node_times, dtype=float)
+    S = t.shape[0]
+    inv = 1.0 / np.diff(t)  # (S-1,) inverse segment lengths
+    # Segment slopes as a matrix: G @ p = (p[k+1] - p[k]) / (t[k+1] - t[k]).
+    G = np.zeros((S - 1, S))
+    G[np.arange(S - 1), np.arange(S - 1)] = -inv
+    G[np.arange(S - 1), np.arange(1, S)] = inv
+    D = np.zeros((S, S))
+    D[0] = G[0]
+    D[-1] = G[-1]
+    if S > 2:
+        D[1:-1] = 0.5 * (G[:-1] + G[1:])
+    return D
+
+
+def node_times(start: float, duration: float, count: int, kind: Interpolation | int) -> np.ndarray:
+    """Evenly spaced node times for a plan that starts at ``start`` and spans ``duration``.
+
+    Zero-order plans space ``count`` nodes ``duration / count`` apart (each holds for one
+    interval); linear and cubic plans put the last node at the end, ``duration / (count - 1)``
+    apart. The spacing is at least 1e-5 s, as in MJPC.
+
+    Returns:
+        ``(count,)`` times.
+    """
+    if count == 1:
+        return np.array([float(start)])
+    divisor = count if Interpolation(kind) is Interpolation.ZERO else count - 1
+    return start + np.arange(count) * max(duration / divisor, 1e-5)
+
+
+class SplinePolicy:
+    """An open-loop plan: a time spline of actions, clamped to the control range. Immutable.
+
+    Args:
+        times: ``(S,)`` node times (s); may be empty (then actions are zeros, clamped).
+        values: ``(S, nu)`` node actions.
+        kind: the interpolation.
+        lower: ``(nu,)`` lower action bounds.
+        upper: ``(nu,)`` upper action bounds.
+    """
+
+    uses_state = False
+
+    def __init__(
+        self,
+        times: np.ndarray,
+        values: np.ndarray,
+        kind: Interpolation | int,
+        lower: np.ndarray,
+        upper: np.ndarray,
+    ):
+        self.times = np.array(times, dtype=float)
+        self.values = np.array(values, dtype=float).reshape(len(self.times), len(lower))
+        self.kind = Interpolation(kind)
+        self.lower, self.upper = lower, upper
+        for a in (self.times, self.values):
+            a.flags.writeable = False
+
+    def actions(self, times: np.ndarray) -> np.ndarray:
+        """``(K, nu)`` actions at ``(K,)`` times."""
+        times = np.atleast_1d(np.asarray(times, dtype=float))
+        W = interpolation_matrix(self.times, times, self.kind)
+        return np.clip(W @ self.values, self.lower, self.upper)
+
+    def action(self, time: float, state: object = None) -> np.ndarray:
+        """``(nu,)`` the action at ``time`` (``state`` is ignored: the plan is open loop)."""
+        return self.actions(np.array([time]))[0]

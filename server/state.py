@@ -1,0 +1,106 @@
+"""The agent's state: what is set before every rollout (the specification's "State").
+
+The simulation state is ``qpos``, ``qvel`` and ``act`` (``qacc`` follows from them by
+``mj_forward``); the initialization state is ``mocap_pos``, ``mocap_quat``, ``userdata`` and
+``time``. :class:`State` holds both as read-only arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+# The full-physics state vector that mujoco.rollout starts from.
+FULLPHYSICS = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
+@dataclass(frozen=True)
+class State:
+    """A snapshot of an agent's state. Arrays are read-only copies.
+
+    Attributes:
+        time: simulation time (s).
+        qpos: ``(nq,)`` generalized positions.
+        qvel: ``(nv,)`` generalized velocities.
+        act: ``(na,)`` actuator activations.
+        mocap_pos: ``(nmocap, 3)`` mocap body positions (m).
+        mocap_quat: ``(nmocap, 4)`` mocap body orientations (w, x, y, z).
+        userdata: ``(nuserdata,)`` user data.
+    """
+
+    time: float
+    qpos: np.ndarray
+    qvel: np.ndarray
+    act: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+    userdata: np.ndarray
+
+    @classmethod
+    def from_data(cls, data: mujoco.MjData) -> State:
+        """Copies the state out of an ``MjData``."""
+        return cls(
+            time=float(data.time),
+            qpos=_frozen(data.qpos),
+            qvel=_frozen(data.qvel),
+            act=_frozen(data.act),
+            mocap_pos=_frozen(data.mocap_pos),
+            mocap_quat=_frozen(data.mocap_quat),
+            userdata=_frozen(data.userdata),
+        )
+
+    def to_data(self, data: mujoco.MjData) -> None:
+        """Writes this state into an ``MjData`` (derived quantities need ``mj_forward``)."""
+        data.time = self.time
+        data.qpos[:] = self.qpos
+        data.qvel[:] = self.qvel
+        data.act[:] = self.act
+        data.mocap_pos[:] = self.mocap_pos
+        data.mocap_quat[:] = self.mocap_quat
+        data.userdata[:] = self.userdata
+
+    def physics_vector(self, model: mujoco.MjModel, scratch: mujoco.MjData) -> np.ndarray:
+        """The ``mjSTATE_FULLPHYSICS`` vector that ``mujoco.rollout`` starts from.
+
+        Args:
+            model: the model whose layout to use.
+            scratch: an ``MjData`` of ``model`` to assemble it in (its other fields are reset).
+
+        Returns:
+            ``(nstate,)`` the state vector.
+        """
+        mujoco.mj_resetData(model, scratch)
+        self.to_data(scratch)
+        out = np.empty(mujoco.mj_stateSize(model, FULLPHYSICS))
+        mujoco.mj_getState(model, scratch, out, FULLPHYSICS)
+        return out
+
+
+def state_offsets(model: mujoco.MjModel, spec: int) -> dict[int, slice]:
+    """Where each component of a state vector lies.
+
+    MuJoCo lays a state vector out in the order of the ``mjtState`` bits, so a component's offset
+    is the size of the components with lower bits.
+
+    Args:
+        model: the model.
+        spec: an ``mjtState`` bit set.
+
+    Returns:
+        For every single bit in ``spec``: its slice in the vector.
+    """
+    out = {}
+    for bit in range(16):
+        flag = 1 << bit
+        if spec & flag:
+            start = mujoco.mj_stateSize(model, spec & (flag - 1))
+            out[flag] = slice(start, start + mujoco.mj_stateSize(model, flag))
+    return out

@@ -1,0 +1,1 @@
+"""Tasks shipped with recede: one folder each, ``task.xml`` plus ``residual.py``."""

@@ -1,0 +1,1 @@
+"""Particle: a planar point mass that moves to a goal (a mocap body)."""
