@@ -1,0 +1,122 @@
+"""The ``recede`` command line: list tasks and run closed-loop demos."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from recede.server.errors import RecedeError
+from recede.server.spec import TaskSpecError
+
+
+def _parse_set(items: Sequence[str]) -> dict[str, list[float]]:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"recede: --set takes NAME=VALUE[,VALUE], got '{item}'")
+        try:
+            out[name.strip()] = [float(v) for v in value.split(",")]
+        except ValueError:
+            raise SystemExit(f"recede: --set {name}: values must be numbers, got '{value}'") from None
+    return out
+
+
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    from recede.server.planners import planner_class
+    from recede.server.registry import task_definitions
+
+    rows = []
+    for name, definition in task_definitions().items():
+        task = definition.load()
+        agent = task.spec.agent
+        planner = planner_class(agent.planner).name
+        terms = ", ".join(f"{t.name}[{t.dim}]" for t in task.spec.terms)
+        rows.append((name, planner, f"{agent.horizon:g} s", terms))
+    width = max(len(r[0]) for r in rows)
+    print(f"{'task':<{width}}  {'planner':<9} {'horizon':<8} terms")
+    for name, planner, horizon, terms in rows:
+        print(f"{name:<{width}}  {planner:<9} {horizon:<8} {terms}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from recede.server.agent import Agent
+    from recede.server.demo import ProgressBar, format_report, plot, run_closed_loop
+
+    agent = Agent(args.task, planner=args.planner, settings=_parse_set(args.set), seed=args.seed)
+    with agent:
+        duration = args.duration if args.duration is not None else agent.task.demo_duration
+        substeps = max(1, round(agent.settings.timestep / agent.model.opt.timestep))
+        print(
+            f"recede demo: {agent.task.name} with {agent.planner.name} for {duration:g} s; "
+            f"{args.iterations} planner iteration(s) every {substeps} physics step(s) "
+            f"({substeps * agent.model.opt.timestep:g} s)",
+            file=sys.stderr,
+        )
+        result = run_closed_loop(
+            agent, duration, args.iterations, progress=ProgressBar(label=f"{agent.task.name} ")
+        )
+    print(format_report(result))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result.to_json(), f, indent=2)
+            f.write("\n")
+    if args.plot:
+        plot(result, args.plot)
+    return 0 if result.success is None or result.success.success else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``recede``."""
+    parser = argparse.ArgumentParser(
+        prog="recede", description="Receding-horizon control with MuJoCo: tasks, planners, demos."
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("tasks", help="list the registered tasks", description="List the tasks: "
+                       "name, default planner, horizon and cost terms.")
+    p.set_defaults(run=_cmd_tasks)
+
+    p = sub.add_parser(
+        "demo",
+        help="run a task in closed loop and report cost and speed",
+        description="Run TASK in closed loop from its home state: plan, act, step the plant. "
+        "Each control step (one planning timestep) runs --iterations planner iterations, then "
+        "steps the plant with the new policy. Prints a report; exits 1 if the task's success "
+        "criterion fails.",
+    )
+    p.add_argument("task", help="task name (see 'recede tasks')")
+    p.add_argument("--planner", help="planner name (default: the task's agent_planner)")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the task's)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--iterations", type=int, default=1,
+                   help="planner iterations per control step (default 1)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a setting, e.g. --set sampling_trajectories=32 (repeatable)")
+    p.add_argument("--json", metavar="FILE", help="also write the summary as JSON")
+    p.add_argument("--plot", metavar="FILE", help="also write a PNG of costs and controls")
+    p.set_defaults(run=_cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``recede`` command."""
+    args = build_parser().parse_args(argv)
+    if getattr(args, "iterations", 1) < 1:
+        print("recede: --iterations must be >= 1", file=sys.stderr)
+        return 2
+    if getattr(args, "duration", None) is not None and not args.duration > 0:
+        print("recede: --duration must be > 0", file=sys.stderr)
+        return 2
+    try:
+        return args.run(args)
+    except (RecedeError, TaskSpecError, RuntimeError) as e:
+        print(f"recede: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
