@@ -1,0 +1,84 @@
+"""Shared fixtures: small inline task models."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recede.server.planners import planner_prefixes
+from recede.server.spec import load_mjcf, parse_task_spec
+from recede.server.task import Task
+
+# A point mass with a mocap goal, userdata and sensors: small enough for exact comparisons.
+POINT_XML = """
+<mujoco model="point">
+  <option timestep="0.01"><flag contact="disable"/></option>
+  <size nuserdata="2"/>
+  <worldbody>
+    <body name="mass" pos="0 0 0.1">
+      <joint name="x" type="slide" axis="1 0 0" damping="0.5"/>
+      <joint name="y" type="slide" axis="0 1 0" damping="0.5"/>
+      <geom type="sphere" size="0.02" mass="0.5"/>
+    </body>
+    <body name="goal" mocap="true" pos="0.2 0.1 0.1"><geom type="sphere" size="0.01"/></body>
+  </worldbody>
+  <actuator>
+    <motor name="ux" joint="x" ctrlrange="-1 1"/>
+    <motor name="uy" joint="y" ctrlrange="-2 2"/>
+  </actuator>
+  <custom>
+    <numeric name="agent_horizon" data="0.5"/>
+    <numeric name="agent_timestep" data="0.01"/>
+    <numeric name="sampling_trajectories" data="8"/>
+    <numeric name="sampling_spline_points" data="4"/>
+    <numeric name="sampling_exploration" data="0.3"/>
+    {custom}
+  </custom>
+  <sensor>
+    <user name="Position" dim="2" user="0 10 0 100"/>
+    <user name="Control" dim="2" user="0 0.1 0 1"/>
+    {sensors}
+    <framepos name="trace0" objtype="body" objname="mass"/>
+    <framepos name="pos" objtype="body" objname="mass"/>
+    <framepos name="goalpos" objtype="body" objname="goal"/>
+    <velocimeter name="unused" site="s"/>
+  </sensor>
+  <keyframe><key name="home" qpos="0.05 -0.05"/></keyframe>
+</mujoco>
+"""
+
+
+def point_xml(custom: str = "", sensors: str = "") -> str:
+    """The point model with extra custom elements or cost-term sensors spliced in."""
+    xml = POINT_XML.replace('<velocimeter name="unused" site="s"/>', "")
+    return xml.replace("{custom}", custom).replace("{sensors}", sensors)
+
+
+class PointTask(Task):
+    """Position error to the goal (from sensors) and the control."""
+
+    name = "point"
+
+    def __init__(self, model, spec):
+        super().__init__(model, spec)
+        self._pos = self.sensor("pos")
+        self._goal = self.mocap("goal")
+
+    def residual(self, rollout, params):
+        B, T = rollout.shape
+        r = np.empty((B, T, 4))
+        r[..., :2] = rollout.sensor(self._pos)[..., :2] - rollout.mocap_pos[..., self._goal, :2]
+        r[..., 2:] = rollout.ctrl
+        return r
+
+
+def make_task(xml: str, cls: type[Task] = PointTask) -> Task:
+    """Compiles an XML string into a task of class ``cls``."""
+    spec, model = load_mjcf(xml=xml)
+    return cls(model, parse_task_spec(spec, model, planner_prefixes()))
+
+
+@pytest.fixture
+def point_task() -> Task:
+    """The point task."""
+    return make_task(point_xml())
