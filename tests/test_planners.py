@@ -115,14 +115,24 @@ def test_sampling_never_gets_worse_at_a_fixed_state():
 
 
 def test_sampling_noise_scales_with_half_the_control_range():
-    agent = _agent("sampling", sampling_trajectories=2000, sampling_exploration=0.1)
-    planner = agent.planner
-    nominal = np.zeros((planner.settings.spline_points, 2))
-    rng = np.random.default_rng(0)
-    noise = rng.standard_normal((2000, 4, 2)) * (0.1 * 0.5 * np.array([2.0, 4.0]))
-    # The same formula the planner uses, checked against its documented scale: std = 0.1 * range/2.
-    np.testing.assert_allclose(noise.std(axis=(0, 1)), [0.1, 0.2], rtol=0.05)
-    assert nominal.shape == (4, 2)
+    # Control ranges are [-1, 1] and [-2, 2]: std = exploration * (hi - lo) / 2 = 0.1 and 0.2.
+    agent = _agent("sampling", sampling_trajectories=4000, sampling_exploration=0.1)
+    nominal = np.full((agent.planner.settings.spline_points, 2), 0.05)
+    values = agent.planner.sample_candidates(nominal)
+    assert values.shape == (4000, 4, 2)
+    np.testing.assert_array_equal(values[0], nominal)
+    # 16000 draws per actuator: the sample std is within 2 % of the true one (4 sigma).
+    np.testing.assert_allclose((values[1:] - nominal).std(axis=(0, 1)), [0.1, 0.2], rtol=0.02)
+
+
+def test_sampling_second_exploration_value():
+    agent = _agent("sampling", sampling_trajectories=4000, sampling_exploration=[0.01, 0.5])
+    values = agent.planner.sample_candidates(np.zeros((4, 2)))
+    wide = np.abs(values[1:, :, 0]).max(axis=1) > 0.1  # 10 sigma of the narrow noise
+    # About 20 % of candidates use the second value (4 sigma band for n = 4000).
+    assert 0.17 < wide.mean() < 0.23
+    # Wide noise is clamped to the range.
+    assert np.all(np.abs(values[..., 0]) <= 1.0)
 
 
 def test_planner_lookup():

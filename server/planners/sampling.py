@@ -84,6 +84,28 @@ class SamplingPlanner(Planner):
     def best_trajectory(self) -> Trajectory | None:
         return self._best
 
+    def sample_candidates(self, nominal: np.ndarray) -> np.ndarray:
+        """Draws the candidates around a nominal plan.
+
+        Args:
+            nominal: ``(S, nu)`` node actions.
+
+        Returns:
+            ``(N, S, nu)`` candidates, clamped; candidate 0 is ``nominal`` itself.
+        """
+        p, s = self.problem, self.settings
+        lo, hi = p.ctrl_lower, p.ctrl_upper
+        N = s.trajectories
+        std = np.full(N, s.exploration[0])
+        if len(s.exploration) > 1 and s.exploration[1] > 0.0:
+            second = self.rng.random(N) < _SECOND_EXPLORATION_PROBABILITY
+            std = np.where(second, s.exploration[1], std)
+        noise = self.rng.standard_normal((N,) + nominal.shape)
+        values = nominal + noise * (std[:, None, None] * (0.5 * (hi - lo)))
+        np.clip(values, lo, hi, out=values)
+        values[0] = nominal
+        return values
+
     def optimize(self, start: State, config: CostConfig) -> IterationStats:
         t_begin = _time.perf_counter()
         p, s = self.problem, self.settings
@@ -96,15 +118,7 @@ class SamplingPlanner(Planner):
         nominal = self._policy.actions(nodes)  # (S, nu), clamped
 
         # 2. Candidates: nominal plus noise relative to half the control range.
-        std = np.full(N, s.exploration[0])
-        if len(s.exploration) > 1 and s.exploration[1] > 0.0:
-            second = self.rng.random(N) < _SECOND_EXPLORATION_PROBABILITY
-            std = np.where(second, s.exploration[1], std)
-        std[0] = 0.0
-        noise = self.rng.standard_normal((N, S, p.model.nu))
-        values = nominal + noise * (std[:, None, None] * (0.5 * (hi - lo)))
-        np.clip(values, lo, hi, out=values)
-        values[0] = nominal
+        values = self.sample_candidates(nominal)
 
         # 3. Actions at the knots; the terminal knot repeats the last action (as MJPC).
         knot_times = start.time + np.arange(T) * p.timestep

@@ -1,0 +1,243 @@
+"""The in-process agent: state, actions, stepping, weights, parameters, modes, costs."""
+
+from __future__ import annotations
+
+import threading
+
+import mujoco
+import numpy as np
+import pytest
+
+from conftest import make_task, point_xml
+from recede.server.agent import Agent
+from recede.server.errors import InvalidArgumentError, NotFoundError, OutOfRangeError
+
+PARAMS = """
+<numeric name="residual_Goal" data="0.5 -1 1"/>
+<numeric name="residual_select_Gait" data="1"/>
+<text name="residual_list_Gait" data="Walk|Trot|Gallop"/>
+<text name="task_transition" data="Stand|Walk|Run"/>
+"""
+
+
+@pytest.fixture
+def agent():
+    with Agent(make_task(point_xml(custom=PARAMS)), nthread=0) as a:
+        yield a
+
+
+def _same_state(a, b):
+    for f in ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "userdata"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    assert a.time == b.time
+
+
+def test_starts_at_home_keyframe(agent):
+    np.testing.assert_array_equal(agent.state.qpos, [0.05, -0.05])
+    assert agent.state.time == 0.0
+
+
+def test_set_state_applies_every_field(agent):
+    s = agent.set_state(time=1.5, qpos=[0.1, 0.2], qvel=[0.3, 0.4], mocap_pos=[[0.0, 0.1, 0.2]],
+                        mocap_quat=[1, 1, 1, 1], userdata=[7, 8])
+    assert s.time == 1.5 and agent.state is s
+    np.testing.assert_array_equal(s.qpos, [0.1, 0.2])
+    np.testing.assert_array_equal(s.mocap_pos, [[0.0, 0.1, 0.2]])
+    np.testing.assert_array_equal(s.mocap_quat, [[0.5, 0.5, 0.5, 0.5]])  # normalised, as MJPC
+    np.testing.assert_array_equal(s.userdata, [7, 8])
+    with pytest.raises(ValueError):
+        s.qpos[0] = 1.0  # snapshots are read-only
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    (dict(qpos=[1, 2, 3]), r"qpos: expected 2 values \(shape \(2,\)\), got shape \(3,\)"),
+    (dict(qvel=[np.nan, 0]), "qvel: values must be finite, got nan at index 0"),
+    (dict(mocap_pos=[[0, 0]]), "mocap_pos: expected 3 values"),
+    (dict(mocap_quat=[0, 0, 0, 0]), "mocap_quat: quaternions must be non-zero"),
+    (dict(userdata="abc"), "userdata: expected numbers"),
+    (dict(time=float("inf")), "time: must be finite"),
+    (dict(qpos=[0.0, 0.0], act=[1.0]), "act: expected 0 values"),
+])
+def test_bad_state_is_rejected_and_nothing_changes(agent, kwargs, message):
+    before = agent.state
+    with pytest.raises(InvalidArgumentError, match=message):
+        agent.set_state(**kwargs)
+    _same_state(agent.state, before)
+
+
+def test_step_advances_the_plant_timestep(agent):
+    agent.planner_step()
+    for _ in range(3):
+        agent.step()
+    assert agent.state.time == pytest.approx(3 * agent.model.opt.timestep, abs=1e-15)
+    assert not np.array_equal(agent.state.qpos, [0.05, -0.05])
+
+
+def test_step_matches_mj_step_with_the_policy_action(agent):
+    agent.planner_step()
+    action = agent.get_action()
+    data = mujoco.MjData(agent.model)
+    agent.state.to_data(data)
+    data.ctrl[:] = action
+    mujoco.mj_step(agent.model, data)
+    agent.step()
+    np.testing.assert_array_equal(agent.state.qpos, data.qpos)
+    np.testing.assert_array_equal(agent.state.qvel, data.qvel)
+
+
+def test_action_averaging_does_not_change_state(agent):
+    agent.planner_step()
+    before = agent.state
+    plain = agent.get_action()
+    averaged = agent.get_action(averaging_duration=0.1)
+    nominal = agent.get_action(averaging_duration=0.1, nominal_action=True)
+    _same_state(agent.state, before)
+    assert not np.array_equal(plain, averaged)
+    # The sampling plan is open loop: the nominal and the closed-loop average coincide.
+    np.testing.assert_allclose(averaged, nominal, rtol=1e-12)
+    times = np.arange(10) * agent.model.opt.timestep
+    np.testing.assert_allclose(averaged, agent.planner.policy.actions(times).mean(axis=0))
+    with pytest.raises(InvalidArgumentError, match="averaging_duration: must be finite and >= 0"):
+        agent.get_action(averaging_duration=-1)
+
+
+def test_feedback_averaging_simulates_without_changing_state(agent):
+    class Feedback:
+        uses_state = True
+
+        def action(self, time, state=None):
+            return np.clip(-(state.qpos if state is not None else np.zeros(2)), -1, 1)
+
+        def actions(self, times):
+            return np.zeros((len(times), 2))
+
+    agent.planner._policy = Feedback()
+    before = agent.state
+    averaged = agent.get_action(averaging_duration=0.05)
+    _same_state(agent.state, before)
+    assert np.all(averaged != 0.0)
+    np.testing.assert_array_equal(agent.get_action(averaging_duration=0.05, nominal_action=True),
+                                  [0.0, 0.0])
+
+
+def test_transition_runs_on_set_state_and_step():
+    agent = Agent("particle", nthread=0)
+    goal = agent.state.mocap_pos.copy()
+    agent.set_state(qpos=goal[0, :2], qvel=[0.0, 0.0])  # at the goal, at rest: it moves
+    assert not np.array_equal(agent.state.mocap_pos, goal)
+
+
+def test_cost_weights(agent):
+    assert agent.cost_weights == {"Position": 10.0, "Control": 0.1}
+    agent.set_cost_weights({"position": 3.0})  # case-insensitive, as MJPC
+    assert agent.cost_weights["Position"] == 3.0
+    with pytest.raises(NotFoundError, match="cost term 'Positon' not found; available: Position, "
+                       "Control"):
+        agent.set_cost_weights({"Control": 1.0, "Positon": 1.0})
+    assert agent.cost_weights == {"Position": 3.0, "Control": 0.1}  # nothing changed
+    with pytest.raises(InvalidArgumentError, match="must be finite and >= 0, got -1"):
+        agent.set_cost_weights({"Control": -1})
+    agent.set_task_parameters({"Goal": 0.25})
+    agent.set_mode("Walk")
+    agent.set_cost_weights({"Control": 2.0}, reset_to_defaults=True)
+    assert agent.cost_weights == {"Position": 10.0, "Control": 2.0}
+    # Resetting weights leaves parameters and mode alone.
+    assert agent.task_parameters()["Goal"] == 0.25 and agent.mode == "Walk"
+
+
+def test_zero_weights_give_zero_action_after_planning():
+    # MJPC's acceptance case: with only the control cost left, the plan is exactly zero.
+    agent = Agent(make_task(point_xml()), nthread=0)
+    agent.set_cost_weights({"Position": 0.0, "Control": 1.0})
+    agent.planner_step()
+    np.testing.assert_array_equal(agent.get_action(), [0.0, 0.0])
+
+
+def test_task_parameters(agent):
+    assert agent.task_parameters() == {"Goal": 0.5, "Gait": "Trot"}
+    agent.set_task_parameters({"residual_Goal": -0.5, "Gait": "Gallop"})
+    assert agent.task_parameters() == {"Goal": -0.5, "Gait": "Gallop"}
+    agent.set_task_parameters({"Gait": 0})
+    assert agent.config.params["Gait"] == 0
+    with pytest.raises(OutOfRangeError, match=r"'Goal' must be in \[-1, 1\], got 2"):
+        agent.set_task_parameters({"Goal": 2.0})
+    with pytest.raises(NotFoundError, match="option of selection 'Gait' 'Canter' not found"):
+        agent.set_task_parameters({"Gait": "Canter"})
+    with pytest.raises(NotFoundError, match="task parameter 'Speed' not found; available: Goal"):
+        agent.set_task_parameters({"Speed": 1.0})
+    with pytest.raises(InvalidArgumentError, match="'Goal' takes a number"):
+        agent.set_task_parameters({"Goal": "high"})
+    assert agent.task_parameters() == {"Goal": -0.5, "Gait": "Walk"}
+
+
+def test_modes(agent):
+    assert agent.modes == ("Stand", "Walk", "Run") and agent.mode == "Stand"
+    agent.set_mode("Run")
+    assert agent.mode == "Run" and agent.config.params.mode_index == 2
+    with pytest.raises(NotFoundError, match="mode 'run' not found; available: Stand, Walk, Run"):
+        agent.set_mode("run")  # exact match, as MJPC
+
+
+def test_residuals_and_costs(agent):
+    agent.set_state(qpos=[0.0, 0.0])
+    residuals = agent.residuals()
+    np.testing.assert_allclose(residuals["Position"], [-0.2, -0.1])
+    values = agent.cost_term_values()
+    assert values["Position"] == pytest.approx(0.5 * (0.04 + 0.01))
+    assert agent.total_cost() == pytest.approx(sum(
+        agent.cost_weights[k] * v for k, v in values.items()))
+
+
+def test_reset_returns_home_and_clears_the_plan(agent):
+    agent.planner_step()
+    agent.step()
+    agent.set_cost_weights({"Control": 5.0})
+    agent.reset()
+    np.testing.assert_array_equal(agent.state.qpos, [0.05, -0.05])
+    assert agent.best_trajectory() is None and agent.stats is None
+    assert agent.cost_weights["Control"] == 5.0  # weights survive a reset, as MJPC
+
+
+def test_setting_overrides():
+    agent = Agent(make_task(point_xml()), settings={"sampling_trajectories": 3,
+                                                    "agent_horizon": 0.1, "task_risk": 0.5})
+    assert agent.planner.settings.trajectories == 3
+    assert agent.settings.horizon_steps == 11 and agent.config.risk == 0.5
+    for bad, message in [({"sampling_trajectories": 0}, "must be >= 1"),
+                         ({"agent_horizon": -1}, "must be > 0"),
+                         ({"gradient_spline_points": 3}, "unknown setting 'gradient_spline_points'"),
+                         ({"sampling_foo": 1}, "unknown setting 'sampling_foo'")]:
+        with pytest.raises(InvalidArgumentError, match=message):
+            Agent(make_task(point_xml()), settings=bad)
+
+
+def test_planning_model_uses_agent_timestep_and_integrator():
+    agent = Agent(make_task(point_xml()), settings={"agent_timestep": 0.02, "agent_integrator": 2})
+    assert agent.planning_model.opt.timestep == 0.02
+    assert agent.planning_model.opt.integrator == 2
+    assert agent.model.opt.timestep == 0.01  # the plant keeps its own
+
+
+def test_actions_readable_while_planning(agent):
+    # GetAction never waits for a running iteration: read actions while another thread plans.
+    agent.planner_step()
+    errors, stop = [], threading.Event()
+
+    def plan():
+        try:
+            while not stop.is_set():
+                agent.planner_step()
+        except Exception as e:  # pragma: no cover - surfaced below
+            errors.append(e)
+
+    thread = threading.Thread(target=plan)
+    thread.start()
+    try:
+        for _ in range(200):
+            a = agent.get_action()
+            assert a.shape == (2,) and np.all(np.isfinite(a))
+            agent.set_state(qvel=[0.0, 0.0])
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+    assert not errors
