@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from recede.server.norms import norm_derivatives, norm_value
+from recede.server.norms import norm_derivatives, value_kernel
 from recede.server.spec import CostTerm
 
 # Below this |R| the transform is the identity, as in MJPC (kRiskNeutralTolerance).
@@ -41,7 +41,7 @@ def term_values(terms: Sequence[CostTerm], residual: np.ndarray) -> np.ndarray:
     """
     out = np.empty(residual.shape[:-1] + (len(terms),))
     for i, term in enumerate(terms):
-        out[..., i] = norm_value(term.norm, residual[..., term.slice], term.params)
+        out[..., i] = value_kernel(term.norm, term.params)(residual[..., term.slice])
     return out
 
 
@@ -86,7 +86,7 @@ def total_return(costs: np.ndarray) -> np.ndarray:
     Returns:
         ``(...)`` returns.
     """
-    return costs.mean(axis=-1)
+    return np.add.reduce(costs, axis=-1) / costs.shape[-1]
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,9 @@ at a zero residual) it is reported as 0 there, so Gauss-Newton Hessians stay fin
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -89,30 +91,37 @@ def norm_value(norm: NormType | int, r: np.ndarray, params: tuple[float, ...] = 
     Returns:
         ``(...)`` values.
     """
-    norm = NormType(norm)
-    r = np.asarray(r, dtype=float)
+    return value_kernel(NormType(norm), tuple(params))(np.asarray(r, dtype=float))
+
+
+@lru_cache(maxsize=None)
+def value_kernel(norm: NormType, params: tuple[float, ...]) -> Callable[[np.ndarray], np.ndarray]:
+    """A function ``r (..., n) -> (...)`` for one norm and parameter set, built once.
+
+    Planners score every rollout through these, so each kernel is a few numpy calls with the
+    parameters already bound.
+    """
     p = params[0] if params else 0.0
     if norm is NormType.NULL:
-        return r[..., 0].copy()
+        return lambda r: r[..., 0].copy()
     if norm is NormType.QUADRATIC:
-        return 0.5 * np.einsum("...i,...i->...", r, r)
+        return lambda r: 0.5 * np.add.reduce(r * r, axis=-1)
     if norm is NormType.L22:
         q = params[1]
-        c = np.einsum("...i,...i->...", r, r)
-        return (c ** (0.5 * q) + p**q) ** (1.0 / q) - p
+        return lambda r: (np.add.reduce(r * r, axis=-1) ** (0.5 * q) + p**q) ** (1.0 / q) - p
     if norm is NormType.L2:
-        return np.sqrt(np.einsum("...i,...i->...", r, r) + p * p) - p
+        return lambda r: np.sqrt(np.add.reduce(r * r, axis=-1) + p * p) - p
     if norm is NormType.COSH:
-        return np.sum(p * p * (np.cosh(r / p) - 1.0), axis=-1)
+        return lambda r: p * p * np.add.reduce(np.cosh(r / p) - 1.0, axis=-1)
     if norm is NormType.POWER:
-        return np.sum(np.abs(r) ** p, axis=-1)
+        return lambda r: np.add.reduce(np.abs(r) ** p, axis=-1)
     if norm is NormType.SMOOTH_ABS:
-        return np.sum(np.sqrt(r * r + p * p) - p, axis=-1)
+        return lambda r: np.add.reduce(np.sqrt(r * r + p * p) - p, axis=-1)
     if norm is NormType.SMOOTH_ABS2:
         q = params[1]
-        return np.sum((np.abs(r) ** q + p**q) ** (1.0 / q) - p, axis=-1)
+        return lambda r: np.add.reduce((np.abs(r) ** q + p**q) ** (1.0 / q) - p, axis=-1)
     # RECTIFY: softplus, written with logaddexp so large r/p cannot overflow.
-    return np.sum(p * np.logaddexp(0.0, r / p), axis=-1)
+    return lambda r: p * np.add.reduce(np.logaddexp(0.0, r / p), axis=-1)
 
 
 def norm_derivatives(

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import time as _time
+from concurrent.futures import ThreadPoolExecutor
 
 import mujoco
 import numpy as np
@@ -38,16 +39,20 @@ def available_cpus() -> int:
 class RolloutEngine:
     """Rolls out batches of action sequences from one start state.
 
-    Holds persistent thread pools and output buffers, so a call allocates nothing large. With
-    ``nthread=None`` the engine times one thread against all CPUs on the first batch of each shape
-    and keeps the faster (results are bit-identical either way: on small models one thread wins,
-    because handing chunks to a pool costs more than it saves).
+    With ``N`` threads the batch is cut into ``N`` contiguous parts: the calling thread rolls out
+    the first and ``N - 1`` persistent worker threads the others, each with its own single-threaded
+    ``mujoco.rollout.Rollout`` (which releases the GIL). Idle workers sleep rather than spin, so
+    the planner's numpy work after a rollout has the cores to itself; with MuJoCo's own pool the
+    same work ran measurably slower on 2 cores. Buffers persist, so a call allocates nothing
+    large. With ``nthread=None`` the engine times one thread against all CPUs on the first batch
+    of each shape and keeps the faster: results are bit-identical either way, and on small batches
+    one thread wins because a hand-off costs more than it saves.
 
     Not thread-safe: use one engine per planner.
 
     Args:
         model: the planning model.
-        nthread: 0 for the calling thread, N for a pool of N threads, None to choose by timing.
+        nthread: threads per rollout (0 or 1: the calling thread only), None to choose by timing.
     """
 
     def __init__(self, model: mujoco.MjModel, nthread: int | None = None):
@@ -55,9 +60,14 @@ class RolloutEngine:
         self._ncpu = available_cpus()
         self._fixed_threads = nthread
         self._threads_for_shape: dict[tuple[int, int], int] = {}
-        self._pools: dict[int, mj_rollout.Rollout] = {}
-        self._datas = [mujoco.MjData(model) for _ in range(max(self._ncpu, nthread or 0, 1))]
-        self._scratch = mujoco.MjData(model)
+        nmax = max(self._ncpu, nthread or 0, 1)
+        self._rollouts = [mj_rollout.Rollout(nthread=0) for _ in range(nmax)]
+        self._datas = [[mujoco.MjData(model)] for _ in range(nmax)]
+        self._workers: ThreadPoolExecutor | None = None
+        # The start vector: a reset MjData's full-physics state (plugin and history defaults),
+        # with time, qpos, qvel and act overwritten from each start state.
+        self._x0_template = np.empty(mujoco.mj_stateSize(model, FULLPHYSICS))
+        mujoco.mj_getState(model, mujoco.MjData(model), self._x0_template, FULLPHYSICS)
         self._buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
         self._sensor_slices = sensor_slices(model)
 
@@ -82,15 +92,10 @@ class RolloutEngine:
         return dict(self._threads_for_shape)
 
     def close(self) -> None:
-        """Shuts down the thread pools."""
-        for pool in self._pools.values():
-            pool.close()
-        self._pools.clear()
-
-    def _pool(self, nthread: int) -> mj_rollout.Rollout:
-        if nthread not in self._pools:
-            self._pools[nthread] = mj_rollout.Rollout(nthread=nthread)
-        return self._pools[nthread]
+        """Stops the worker threads."""
+        if self._workers is not None:
+            self._workers.shutdown()
+            self._workers = None
 
     def _buffers_for(self, B: int, T: int) -> tuple[np.ndarray, ...]:
         if (B, T) not in self._buffers:
@@ -105,19 +110,38 @@ class RolloutEngine:
             )
         return self._buffers[(B, T)]
 
-    def _run(self, nthread: int, x0: np.ndarray, control: np.ndarray, out: tuple) -> None:
+    def _run_part(self, k: int, part: slice, x0, control, out) -> None:
         state, sensordata, models = out
-        self._pool(nthread).rollout(
-            models,
-            self._datas[: max(nthread, 1)],
-            x0,
-            control,
+        self._rollouts[k].rollout(
+            models[part],
+            self._datas[k],
+            x0[part],
+            control[part],
             control_spec=self._control_spec,
             skip_checks=True,
             nstep=control.shape[1],
-            state=state,
-            sensordata=sensordata,
+            state=state[part],
+            sensordata=sensordata[part],
         )
+
+    def _run(self, nthread: int, x0: np.ndarray, control: np.ndarray, out: tuple) -> None:
+        B = x0.shape[0]
+        n = min(max(nthread, 1), B)
+        if n == 1:
+            self._run_part(0, slice(0, B), x0, control, out)
+            return
+        if self._workers is None:
+            self._workers = ThreadPoolExecutor(
+                max_workers=len(self._rollouts) - 1, thread_name_prefix="recede-rollout")
+        bounds = [B * k // n for k in range(n + 1)]
+        futures = [
+            self._workers.submit(self._run_part, k, slice(bounds[k], bounds[k + 1]), x0, control,
+                                 out)
+            for k in range(1, n)
+        ]
+        self._run_part(0, slice(bounds[0], bounds[1]), x0, control, out)
+        for f in futures:
+            f.result()
 
     def _choose_threads(self, B: int, T: int, x0: np.ndarray, control: np.ndarray, out) -> int:
         if self._fixed_threads is not None:
@@ -157,18 +181,22 @@ class RolloutEngine:
             control[..., offs[int(_S.mjSTATE_MOCAP_QUAT)]] = start.mocap_quat.ravel()
         if m.nuserdata:
             control[..., offs[int(_S.mjSTATE_USERDATA)]] = start.userdata
-        x0[:] = start.physics_vector(m, self._scratch)
+        x0[:] = self._x0_template
+        x0[:, self._time] = start.time
+        x0[:, self._qpos] = start.qpos
+        x0[:, self._qvel] = start.qvel
+        x0[:, self._act] = start.act
         out = (state_out, sensor_out, models)
         nthread = self._choose_threads(B, T, x0, control, out)
         self._run(nthread, x0, control, out)
 
         knots[:, 0] = x0[0]
         knots[:, 1:] = state_out[:, :-1]
-        # Diverged rollouts stop their clock: the final time falls short of T steps.
+        # MuJoCo's own checks stop a rollout whose state goes bad (non-finite or huge qpos, qvel
+        # or qacc); its clock then stops, so the final time falls short of T steps. Non-finite
+        # sensor values surface as non-finite costs, which the evaluation marks failed.
         expected_end = start.time + T * m.opt.timestep
-        failed = np.abs(state_out[:, -1, self._time] - expected_end) > 0.5 * m.opt.timestep
-        failed |= ~np.isfinite(state_out).all(axis=(1, 2))
-        failed |= ~np.isfinite(sensor_out).all(axis=(1, 2))
+        failed = ~(np.abs(state_out[:, -1, self._time] - expected_end) <= 0.5 * m.opt.timestep)
 
         rollout = Rollout(
             time=knots[..., self._time],
@@ -177,9 +205,9 @@ class RolloutEngine:
             act=knots[..., self._act],
             ctrl=control[..., offs[int(_S.mjSTATE_CTRL)]],
             sensordata=sensor_out,
-            mocap_pos=np.broadcast_to(start.mocap_pos, (B, T) + start.mocap_pos.shape),
-            mocap_quat=np.broadcast_to(start.mocap_quat, (B, T) + start.mocap_quat.shape),
-            userdata=np.broadcast_to(start.userdata, (B, T) + start.userdata.shape),
+            mocap_pos=start.mocap_pos,
+            mocap_quat=start.mocap_quat,
+            userdata=start.userdata,
             sensor_slices=self._sensor_slices,
         )
         return rollout, failed

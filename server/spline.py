@@ -49,16 +49,15 @@ def interpolation_matrix(
         W[:, 0] = 1.0
         return W
     rows = np.arange(K)
-    # Index of the last node at or before each query, clamped into [0, S-2] for the segment.
+    # Index of the last node at or before each query; clamping the segment index into [0, S-2]
+    # and the segment fraction into [0, 1] gives constant extrapolation at both ends.
     lower = np.searchsorted(t, q, side="right") - 1
-    before, after = q < t[0], q >= t[-1]
     if kind is Interpolation.ZERO:
         W[rows, np.clip(lower, 0, S - 1)] = 1.0
         return W
     i = np.clip(lower, 0, S - 2)
     span = t[i + 1] - t[i]
     s = np.clip((q - t[i]) / span, 0.0, 1.0)
-    s = np.where(before, 0.0, np.where(after, 1.0, s))
     if kind is Interpolation.LINEAR:
         W[rows, i] += 1.0 - s
         W[rows, i + 1] += s
@@ -89,6 +88,15 @@ def slope_matrix(node_times: np.ndarray) -> np.ndarray:
     if S > 2:
         D[1:-1] = 0.5 * (G[:-1] + G[1:])
     return D
+
+
+def _slopes(times: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``slope_matrix(times) @ values`` without building the matrix: ``(S, nu)`` slopes."""
+    g = (values[1:] - values[:-1]) / (times[1:] - times[:-1])[:, None]
+    m = np.empty_like(values)
+    m[0], m[-1] = g[0], g[-1]
+    m[1:-1] = 0.5 * (g[:-1] + g[1:])
+    return m
 
 
 def node_times(start: float, duration: float, count: int, kind: Interpolation | int) -> np.ndarray:
@@ -132,14 +140,37 @@ class SplinePolicy:
         self.values = np.array(values, dtype=float).reshape(len(self.times), len(lower))
         self.kind = Interpolation(kind)
         self.lower, self.upper = lower, upper
+        # Cubic slopes depend only on the nodes: computed once, here.
+        self._slopes = (
+            _slopes(self.times, self.values)
+            if self.kind is Interpolation.CUBIC and len(self.times) > 1 else None
+        )
         for a in (self.times, self.values):
             a.flags.writeable = False
 
     def actions(self, times: np.ndarray) -> np.ndarray:
-        """``(K, nu)`` actions at ``(K,)`` times."""
-        times = np.atleast_1d(np.asarray(times, dtype=float))
-        W = interpolation_matrix(self.times, times, self.kind)
-        return np.clip(W @ self.values, self.lower, self.upper)
+        """``(K, nu)`` actions at ``(K,)`` times (the same values as ``interpolation_matrix``)."""
+        q = times if isinstance(times, np.ndarray) and times.ndim == 1 else np.atleast_1d(
+            np.asarray(times, dtype=float))
+        t, p = self.times, self.values
+        S = t.shape[0]
+        if S < 2:
+            out = np.zeros((q.shape[0], p.shape[1])) if S == 0 else np.repeat(p, len(q), axis=0)
+        elif self.kind is Interpolation.ZERO:
+            out = p[np.clip(t.searchsorted(q, side="right") - 1, 0, S - 1)]
+        else:
+            i = np.minimum(np.maximum(t.searchsorted(q, side="right") - 1, 0), S - 2)
+            span = t[i + 1] - t[i]
+            s = np.minimum(np.maximum((q - t[i]) / span, 0.0), 1.0)[:, None]
+            if self.kind is Interpolation.LINEAR:
+                out = (1.0 - s) * p[i] + s * p[i + 1]
+            else:
+                s2, s3 = s * s, s * s * s
+                m, h = self._slopes, span[:, None]
+                out = ((2 * s3 - 3 * s2 + 1) * p[i] + (s3 - 2 * s2 + s) * h * m[i]
+                       + (-2 * s3 + 3 * s2) * p[i + 1] + (s3 - s2) * h * m[i + 1])
+        np.maximum(out, self.lower, out=out)
+        return np.minimum(out, self.upper, out=out)
 
     def action(self, time: float, state: object = None) -> np.ndarray:
         """``(nu,)`` the action at ``time`` (``state`` is ignored: the plan is open loop)."""

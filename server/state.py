@@ -67,22 +67,6 @@ class State:
         data.mocap_quat[:] = self.mocap_quat
         data.userdata[:] = self.userdata
 
-    def physics_vector(self, model: mujoco.MjModel, scratch: mujoco.MjData) -> np.ndarray:
-        """The ``mjSTATE_FULLPHYSICS`` vector that ``mujoco.rollout`` starts from.
-
-        Args:
-            model: the model whose layout to use.
-            scratch: an ``MjData`` of ``model`` to assemble it in (its other fields are reset).
-
-        Returns:
-            ``(nstate,)`` the state vector.
-        """
-        mujoco.mj_resetData(model, scratch)
-        self.to_data(scratch)
-        out = np.empty(mujoco.mj_stateSize(model, FULLPHYSICS))
-        mujoco.mj_getState(model, scratch, out, FULLPHYSICS)
-        return out
-
 
 def state_offsets(model: mujoco.MjModel, spec: int) -> dict[int, slice]:
     """Where each component of a state vector lies.

@@ -44,6 +44,9 @@ class Rollout:
         mocap_pos: ``(B, T, nmocap, 3)``.
         mocap_quat: ``(B, T, nmocap, 4)``.
         userdata: ``(B, T, nuserdata)``.
+
+    Mocap poses and userdata are constant over a planning rollout; they may be given without the
+    leading ``(B, T)`` axes and are then broadcast (as read-only views) when read.
     """
 
     def __init__(
@@ -62,8 +65,26 @@ class Rollout:
     ):
         self.time, self.qpos, self.qvel, self.act = time, qpos, qvel, act
         self.ctrl, self.sensordata = ctrl, sensordata
-        self.mocap_pos, self.mocap_quat, self.userdata = mocap_pos, mocap_quat, userdata
+        self._mocap_pos, self._mocap_quat, self._userdata = mocap_pos, mocap_quat, userdata
         self._sensor_slices = sensor_slices
+
+    def _per_knot(self, a: np.ndarray, tail: int) -> np.ndarray:
+        return a if a.ndim == tail + 2 else np.broadcast_to(a, self.time.shape + a.shape)
+
+    @property
+    def mocap_pos(self) -> np.ndarray:
+        """``(B, T, nmocap, 3)`` mocap positions (m)."""
+        return self._per_knot(self._mocap_pos, 2)
+
+    @property
+    def mocap_quat(self) -> np.ndarray:
+        """``(B, T, nmocap, 4)`` mocap orientations."""
+        return self._per_knot(self._mocap_quat, 2)
+
+    @property
+    def userdata(self) -> np.ndarray:
+        """``(B, T, nuserdata)`` user data."""
+        return self._per_knot(self._userdata, 1)
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -57,6 +57,16 @@ class SamplingPlanner(Planner):
         super().__init__(problem, settings, rng)
         self._iteration = 0
         self._best: Trajectory | None = None
+        # Knots and nodes keep their offsets from the start time, so the matrix from node values
+        # to knot actions is the same every iteration: built once.
+        kind = Interpolation(settings.representation)
+        self._node_offsets = node_times(0.0, problem.duration, settings.spline_points, kind)
+        knots = np.arange(problem.horizon_steps - 1) * problem.timestep
+        self._knot_matrix = interpolation_matrix(self._node_offsets, knots, kind)  # (T-1, S)
+        self._noise_scale = np.full((settings.trajectories, 1, 1), settings.exploration[0]) * (
+            0.5 * (problem.ctrl_upper - problem.ctrl_lower))
+        traces = problem.task.spec.traces
+        self._trace_columns = np.array([tr.adr + k for tr in traces for k in range(3)], dtype=int)
         self.reset()
 
     def _empty_policy(self, initial_action: np.ndarray | None, time: float = 0.0) -> SplinePolicy:
@@ -96,13 +106,15 @@ class SamplingPlanner(Planner):
         p, s = self.problem, self.settings
         lo, hi = p.ctrl_lower, p.ctrl_upper
         N = s.trajectories
-        std = np.full(N, s.exploration[0])
+        scale = self._noise_scale  # (N, 1, nu): std * (hi - lo) / 2
         if len(s.exploration) > 1 and s.exploration[1] > 0.0:
             second = self.rng.random(N) < _SECOND_EXPLORATION_PROBABILITY
-            std = np.where(second, s.exploration[1], std)
+            std = np.where(second, s.exploration[1], s.exploration[0])
+            scale = std[:, None, None] * (0.5 * (hi - lo))
         noise = self.rng.standard_normal((N,) + nominal.shape)
-        values = nominal + noise * (std[:, None, None] * (0.5 * (hi - lo)))
-        np.clip(values, lo, hi, out=values)
+        values = nominal + noise * scale
+        np.maximum(values, lo, out=values)
+        np.minimum(values, hi, out=values)
         values[0] = nominal
         return values
 
@@ -110,22 +122,22 @@ class SamplingPlanner(Planner):
         t_begin = _time.perf_counter()
         p, s = self.problem, self.settings
         lo, hi = p.ctrl_lower, p.ctrl_upper
-        N, S, T = s.trajectories, s.spline_points, p.horizon_steps
+        N, T = s.trajectories, p.horizon_steps
         kind = Interpolation(s.representation)
 
         # 1. The nominal: the current plan resampled onto fresh nodes from the start time.
-        nodes = node_times(start.time, p.duration, S, kind)
+        nodes = start.time + self._node_offsets
         nominal = self._policy.actions(nodes)  # (S, nu), clamped
 
         # 2. Candidates: nominal plus noise relative to half the control range.
         values = self.sample_candidates(nominal)
 
         # 3. Actions at the knots; the terminal knot repeats the last action (as MJPC).
-        knot_times = start.time + np.arange(T) * p.timestep
-        W = interpolation_matrix(nodes, knot_times[:-1], kind)  # (T-1, S)
         actions = np.empty((N, T, p.model.nu))
-        np.matmul(W, values, out=actions[:, :-1])
-        np.clip(actions[:, :-1], lo, hi, out=actions[:, :-1])
+        head = actions[:, :-1]
+        np.matmul(self._knot_matrix, values, out=head)
+        np.maximum(head, lo, out=head)
+        np.minimum(head, hi, out=head)
         actions[:, -1] = actions[:, -2]
 
         # 4. Roll out, score, pick the best; failed rollouts score inf.
@@ -140,10 +152,7 @@ class SamplingPlanner(Planner):
         if np.isfinite(ev.returns[winner]):
             self._previous = self._policy
             self._policy = SplinePolicy(nodes, values[winner], kind, lo, hi)
-            traces = np.stack(
-                [rollout.sensordata[winner, :, tr.adr:tr.adr + 3] for tr in p.task.spec.traces],
-                axis=1,
-            ) if p.task.spec.traces else np.zeros((T, 0, 3))
+            traces = rollout.sensordata[winner][:, self._trace_columns].reshape(T, -1, 3)
             self._best = Trajectory(
                 times=rollout.time[winner].copy(),
                 states=np.concatenate(

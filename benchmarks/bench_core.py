@@ -1,0 +1,285 @@
+"""Planning-core benchmark: a sampling iteration against a raw rollout, and demo real-time factors.
+
+Run from the repository root (after ``pip install -e .``)::
+
+    python benchmarks/bench_core.py            # writes BENCHMARKS.md and benchmarks/results/core.json
+    python benchmarks/bench_core.py --quick    # fewer repeats, for a smoke run
+
+What it measures, in one run:
+
+1. Iteration overhead. One predictive-sampling iteration (resample, noise, splines, rollout,
+   residual, cost, selection, publication) against a bare ``mujoco.rollout`` call on the same
+   batch: same model, start state, trajectories, steps and thread count (the count the planner's
+   engine chose by timing). Two sizes: the cartpole at 32 trajectories x 25 steps, where fixed
+   per-iteration costs dominate, and a 64 x 100 batch on a larger model with contacts (a 3-D
+   quadruped, nq 15, nu 8). Planner and raw calls alternate in one loop, so machine noise hits
+   both alike; the figure is the ratio of medians. Target: at most 1.15.
+2. Closed-loop demos. ``recede demo`` on every registered task with its defaults: the real-time
+   factor (sim time / wall time), the mean cost and whether the task's success criterion held.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from recede.server.agent import Agent
+from recede.server.demo import run_closed_loop
+from recede.server.planners import planner_prefixes
+from recede.server.registry import task_definitions
+from recede.server.rollout import available_cpus
+from recede.server.spec import load_mjcf, parse_task_spec
+from recede.server.task import Task
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGET_RATIO = 1.15
+
+# A quadruped with a free torso, four two-joint legs and floor contacts: the "larger model".
+QUADRUPED_XML = """
+<mujoco model="bench quadruped">
+  <option timestep="0.005"/>
+  <default>
+    <joint type="hinge" damping="0.2" limited="true" range="-60 60"/>
+    <geom type="capsule" size="0.04" density="500"/>
+    <motor ctrllimited="true" ctrlrange="-1 1" gear="8"/>
+  </default>
+  <worldbody>
+    <geom name="floor" type="plane" size="5 5 0.1"/>
+    <body name="torso" pos="0 0 0.45">
+      <freejoint name="root"/>
+      <geom name="torso" type="box" size="0.3 0.15 0.05"/>
+      {legs}
+    </body>
+  </worldbody>
+  <actuator>{motors}</actuator>
+  <custom>
+    <numeric name="agent_horizon" data="0.495"/>
+    <numeric name="agent_timestep" data="0.005"/>
+    <numeric name="sampling_trajectories" data="64"/>
+    <numeric name="sampling_spline_points" data="5"/>
+    <numeric name="sampling_exploration" data="0.3"/>
+  </custom>
+  <sensor>
+    <user name="Height" dim="1" user="6 10 0 100 0.05"/>
+    <user name="Speed" dim="1" user="0 1 0 10"/>
+    <user name="Control" dim="8" user="0 0.1 0 1"/>
+    <framepos name="torso_pos" objtype="body" objname="torso"/>
+    <velocimeter name="torso_vel" site="torso_site"/>
+  </sensor>
+</mujoco>
+"""
+
+
+def _quadruped_xml() -> str:
+    legs, motors = [], []
+    for name, x, y in [("fl", 0.25, 0.15), ("fr", 0.25, -0.15), ("bl", -0.25, 0.15),
+                       ("br", -0.25, -0.15)]:
+        legs.append(
+            f'<body name="{name}_thigh" pos="{x} {y} 0">'
+            f'<joint name="{name}_hip" axis="0 1 0"/>'
+            f'<geom name="{name}_thigh" fromto="0 0 0 0 0 -0.2"/>'
+            f'<body name="{name}_shin" pos="0 0 -0.2">'
+            f'<joint name="{name}_knee" axis="0 1 0"/>'
+            f'<geom name="{name}_shin" fromto="0 0 0 0 0 -0.2"/></body></body>'
+        )
+        motors.append(f'<motor name="{name}_hip" joint="{name}_hip"/>'
+                      f'<motor name="{name}_knee" joint="{name}_knee"/>')
+    xml = QUADRUPED_XML.replace("{legs}", "".join(legs) + '<site name="torso_site"/>')
+    return xml.replace("{motors}", "".join(motors))
+
+
+class BenchQuadruped(Task):
+    """Stand at 0.45 m and walk forward at 0.5 m/s: a residual of realistic cost."""
+
+    name = "bench_quadruped"
+
+    def __init__(self, model, spec):
+        super().__init__(model, spec)
+        self._pos, self._vel = self.sensor("torso_pos"), self.sensor("torso_vel")
+
+    def residual(self, rollout, params):
+        B, T = rollout.shape
+        r = np.empty((B, T, 10))
+        r[..., 0] = rollout.sensor(self._pos)[..., 2] - 0.45
+        r[..., 1] = rollout.sensor(self._vel)[..., 0] - 0.5
+        r[..., 2:] = rollout.ctrl
+        return r
+
+
+def _machine() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cpus": available_cpus(),
+        "python": platform.python_version(),
+        "mujoco": mujoco.__version__,
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+    }
+
+
+def bench_iteration(agent: Agent, rounds: int, reps: int) -> dict:
+    """Alternates planner iterations and raw rollouts of the same batch; returns medians.
+
+    The raw rollout replays the planner's last batch (its start states and actions) through the
+    engine's bare ``mujoco.rollout`` calls (same model, trajectories, steps and thread split,
+    separate output buffers) with none of the planner's work; MuJoCo's own thread pool on the
+    same batch is reported for reference.
+    """
+    planner, engine = agent.planner, agent.planner.problem.engine
+    for _ in range(10):  # warm up: choose threads, fill caches, move off the start state
+        agent.planner_step()
+    B, T = planner.settings.trajectories, agent.settings.horizon_steps
+    nthread = engine.threads[(B, T)]
+    model = agent.planning_model
+    control, _, _, _, x0, _ = engine._buffers_for(B, T)
+    control, x0 = control.copy(), x0.copy()
+    out = (np.empty((B, T, x0.shape[1])), np.empty((B, T, model.nsensordata)), [model] * B)
+    pool_threads = max(available_cpus(), 1)
+    pool_datas = [mujoco.MjData(model) for _ in range(pool_threads)]
+    plan_times, raw_times, pool_times = [], [], []
+    with mj_rollout.Rollout(nthread=pool_threads) as pool:
+        for _ in range(rounds):
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                agent.planner_step()
+                t1 = time.perf_counter()
+                engine._run(nthread, x0, control, out)
+                t2 = time.perf_counter()
+                np.copyto(control, engine._buffers_for(B, T)[0])  # replay this very batch next
+                np.copyto(x0, engine._buffers_for(B, T)[4])
+                plan_times.append(t1 - t0)
+                raw_times.append(t2 - t1)
+            for _ in range(reps // 4):
+                t0 = time.perf_counter()
+                pool.rollout(out[2], pool_datas, x0, control, control_spec=engine._control_spec,
+                             skip_checks=True, nstep=T,
+                             state=out[0], sensordata=out[1])
+                pool_times.append(time.perf_counter() - t0)
+    plan, rawt = float(np.median(plan_times)), float(np.median(raw_times))
+    return {
+        "trajectories": B,
+        "steps": T,
+        "threads": max(nthread, 1),
+        "plan_ms": 1e3 * plan,
+        "raw_ms": 1e3 * rawt,
+        "mujoco_pool_ms": 1e3 * float(np.median(pool_times)),
+        "ratio": plan / rawt,
+        "overhead_us": 1e6 * (plan - rawt),
+        "samples": len(plan_times),
+    }
+
+
+def bench_demos() -> list[dict]:
+    """Each registered task's default closed-loop demo."""
+    rows = []
+    for name in task_definitions():
+        with Agent(name, seed=0) as agent:
+            result = run_closed_loop(agent, agent.task.demo_duration)
+        rows.append({
+            "task": name,
+            "planner": result.planner,
+            "sim_time": result.sim_time,
+            "wall_time": result.wall_time,
+            "realtime_factor": result.realtime_factor,
+            "mean_cost": result.mean_cost,
+            "success": None if result.success is None else result.success.success,
+            "reason": None if result.success is None else result.success.reason,
+        })
+        print(f"  demo {name}: {result.realtime_factor:.2f}x real time, success "
+              f"{rows[-1]['success']}", file=sys.stderr)
+    return rows
+
+
+def _markdown(results: dict) -> str:
+    m = results["machine"]
+    lines = [
+        "# Benchmarks",
+        "",
+        "Written by `python benchmarks/bench_core.py` (see its docstring for the method); do not "
+        "edit by hand.",
+        "",
+        f"Machine: {m['cpu']}, {m['cpus']} CPUs; Python {m['python']}, MuJoCo {m['mujoco']}, "
+        f"NumPy {m['numpy']}; {m['platform']}. Run on {results['date']}.",
+        "",
+        "## Sampling iteration vs raw rollout (same batch, same threads)",
+        "",
+        f"Target: ratio <= {TARGET_RATIO}.",
+        "",
+        "| case | trajectories x steps | threads | iteration (ms) | raw rollout (ms) | ratio | "
+        "overhead (us) | MuJoCo pool, all CPUs (ms) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in results["iteration"].items():
+        lines.append(
+            f"| {name} | {r['trajectories']} x {r['steps']} | {r['threads']} | {r['plan_ms']:.3f} "
+            f"| {r['raw_ms']:.3f} | {r['ratio']:.3f} | {r['overhead_us']:.0f} | "
+            f"{r['mujoco_pool_ms']:.3f} |"
+        )
+    lines += [
+        "",
+        "Medians over alternating calls; the overhead is the planner's own Python work per "
+        "iteration (noise, splines, residual, norms, selection).",
+        "",
+        "## Closed-loop demos (`recede demo TASK`, defaults, seed 0)",
+        "",
+        "| task | planner | sim time (s) | wall time (s) | real-time factor | mean cost | success |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in results["demos"]:
+        lines.append(
+            f"| {r['task']} | {r['planner']} | {r['sim_time']:.2f} | {r['wall_time']:.2f} | "
+            f"{r['realtime_factor']:.2f} | {r['mean_cost']:.3f} | {r['success']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats (smoke run)")
+    parser.add_argument("--output", default=str(ROOT / "BENCHMARKS.md"), help="markdown report")
+    parser.add_argument("--json", default=str(ROOT / "benchmarks" / "results" / "core.json"),
+                        help="machine-readable results")
+    args = parser.parse_args()
+    rounds, reps = (2, 50) if args.quick else (5, 200)
+
+    results = {"machine": _machine(), "date": time.strftime("%Y-%m-%d"), "iteration": {}}
+    print("iteration: cartpole 32 x 25", file=sys.stderr)
+    with Agent("cartpole", settings={"sampling_trajectories": 32, "agent_horizon": 0.24}) as a:
+        results["iteration"]["cartpole (small batch)"] = bench_iteration(a, rounds, reps)
+    print("iteration: quadruped 64 x 100", file=sys.stderr)
+    spec, model = load_mjcf(xml=_quadruped_xml())
+    task = BenchQuadruped(model, parse_task_spec(spec, model, planner_prefixes()))
+    with Agent(task) as a:
+        results["iteration"]["quadruped (large batch)"] = bench_iteration(
+            a, rounds, max(reps // 10, 5))
+    for name, r in results["iteration"].items():
+        print(f"  {name}: ratio {r['ratio']:.3f} ({r['plan_ms']:.3f} vs {r['raw_ms']:.3f} ms, "
+              f"{r['threads']} threads)", file=sys.stderr)
+    print("demos", file=sys.stderr)
+    results["demos"] = bench_demos()
+
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    Path(args.output).write_text(_markdown(results))
+    print(f"wrote {args.output} and {args.json}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
