@@ -33,7 +33,7 @@ from mujoco import rollout as mj_rollout
 
 from recede.server.agent import Agent
 from recede.server.demo import run_closed_loop
-from recede.server.planners import planner_prefixes
+from recede.server.planners import settings_by_prefix
 from recede.server.registry import task_definitions
 from recede.server.rollout import available_cpus
 from recede.server.spec import load_mjcf, parse_task_spec
@@ -264,7 +264,7 @@ def main() -> int:
         results["iteration"]["cartpole (small batch)"] = bench_iteration(a, rounds, reps)
     print("iteration: quadruped 64 x 100", file=sys.stderr)
     spec, model = load_mjcf(xml=_quadruped_xml())
-    task = BenchQuadruped(model, parse_task_spec(spec, model, planner_prefixes()))
+    task = BenchQuadruped(model, parse_task_spec(spec, model, settings_by_prefix()))
     with Agent(task) as a:
         results["iteration"]["quadruped (large batch)"] = bench_iteration(
             a, rounds, max(reps // 10, 5))

@@ -36,7 +36,7 @@ from recede.server.planners import (
     PlanningProblem,
     Trajectory,
     planner_class,
-    planner_prefixes,
+    settings_by_prefix,
     planner_settings,
 )
 from recede.server.registry import load_task
@@ -108,12 +108,12 @@ class Agent:
         self.task = load_task(task) if isinstance(task, str) else task
         spec = self.task.spec
         overrides = _normalise_settings(settings)
-        prefixes = ("agent_", "task_risk") + tuple(p + "_" for p in planner_prefixes())
+        prefixes = ("agent_", "task_risk") + tuple(p + "_" for p in settings_by_prefix())
         for name in overrides:
             if not name.startswith(prefixes):
                 raise InvalidArgumentError(
                     f"unknown setting '{name}': overrides take agent_*, task_risk or a planner's "
-                    f"settings ({', '.join(p + '_*' for p in planner_prefixes())})"
+                    f"settings ({', '.join(p + '_*' for p in settings_by_prefix())})"
                 )
         try:
             self.settings: AgentSettings = parse_settings(

@@ -17,6 +17,7 @@ import time as _time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
 from recede.server.agent import Agent
@@ -40,6 +41,7 @@ class DemoResult:
         physics_steps_per_control: plant steps per control step.
         term_names: cost-term names.
         weights: ``(M,)`` term weights during the run.
+        actuator_names: the plant's actuator names (columns of ``log.ctrl``).
         mean_term_cost: ``(M,)`` time-mean weighted cost of each term.
         final_term_cost: ``(M,)`` weighted cost of each term at the end.
         mean_cost: time-mean of the weighted stage cost.
@@ -60,6 +62,7 @@ class DemoResult:
     physics_steps_per_control: int
     term_names: tuple[str, ...]
     weights: np.ndarray
+    actuator_names: tuple[str, ...]
     mean_term_cost: np.ndarray
     final_term_cost: np.ndarray
     mean_cost: float
@@ -162,6 +165,10 @@ def run_closed_loop(
         physics_steps_per_control=substeps,
         term_names=tuple(t.name for t in terms),
         weights=weights,
+        actuator_names=tuple(
+            mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, i) or f"u{i}"
+            for i in range(model.nu)
+        ),
         mean_term_cost=weighted.mean(axis=0),
         final_term_cost=weighted[-1],
         mean_cost=float(log.cost.mean()),
@@ -243,8 +250,8 @@ def plot(result: DemoResult, path: str) -> None:
     ax_cost.set_yscale("symlog", linthresh=1e-3)
     ax_cost.legend(loc="upper right", fontsize="small")
     ax_cost.set_title(f"{result.task} - {result.planner}")
-    for j in range(log.ctrl.shape[1]):
-        ax_ctrl.plot(log.time, log.ctrl[:, j], label=f"u{j}")
+    for j, name in enumerate(result.actuator_names):
+        ax_ctrl.plot(log.time, log.ctrl[:, j], label=name)
     ax_ctrl.set_ylabel("control")
     ax_ctrl.set_xlabel("time (s)")
     ax_ctrl.legend(loc="upper right", fontsize="small")

@@ -14,7 +14,7 @@ from importlib import resources
 from pathlib import Path
 
 from recede.server.errors import NotFoundError
-from recede.server.planners import planner_prefixes
+from recede.server.planners import settings_by_prefix
 from recede.server.spec import TaskSpecError, load_mjcf, parse_task_spec
 from recede.server.task import Task
 
@@ -66,7 +66,7 @@ class TaskDefinition:
             NotFoundError: the model lacks a name the residual uses.
         """
         spec, model = load_mjcf(path=self.xml_path) if xml is None else load_mjcf(xml=xml)
-        task_spec = parse_task_spec(spec, model, planner_prefixes())
+        task_spec = parse_task_spec(spec, model, settings_by_prefix())
         return self.task_class()(model, task_spec)
 
 

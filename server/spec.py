@@ -109,8 +109,8 @@ class TaskSpec:
         risk: default risk parameter ``R`` (``task_risk``).
         traces: the trace sensors.
         agent: the ``agent_*`` settings.
-        planner_numerics: numerics under a planner prefix, by full name (validated by
-            :func:`recede.server.planners.planner_settings`).
+        planner_numerics: numerics under a planner prefix, by full name (validated; an agent
+            parses them, with its overrides, into its planner's settings).
         numerics: the task's own numerics (no known prefix), by name.
         texts: the task's own texts, by name.
     """
@@ -255,14 +255,15 @@ def _parse_traces(spec: mujoco.MjSpec, model: mujoco.MjModel) -> tuple[TraceSens
 
 
 def parse_task_spec(
-    spec: mujoco.MjSpec, model: mujoco.MjModel, planner_prefixes: tuple[str, ...]
+    spec: mujoco.MjSpec, model: mujoco.MjModel, planner_settings: Mapping[str, type]
 ) -> TaskSpec:
     """Parses and validates a task's MJCF.
 
     Args:
         spec: the task file as an ``MjSpec`` (gives the exact ``user`` lengths).
         model: the compiled model of ``spec``.
-        planner_prefixes: the registered planners' setting prefixes (``"sampling"``, ...).
+        planner_settings: the registered planners' settings classes by prefix (``"sampling"``);
+            every numeric under one of these prefixes must be a valid setting of that class.
 
     Returns:
         The task specification.
@@ -281,7 +282,7 @@ def parse_task_spec(
     numerics = {n.name: tuple(float(v) for v in n.data) for n in spec.numerics}
     texts = {t.name: t.data for t in spec.texts}
 
-    planner_heads = tuple(p + "_" for p in planner_prefixes)
+    planner_heads = tuple(p + "_" for p in planner_settings)
     planner_numerics, own = {}, {}
     for name, data in numerics.items():
         if name.startswith(planner_heads):
@@ -295,6 +296,8 @@ def parse_task_spec(
             own[name] = data
     try:
         agent = parse_settings(AgentSettings, "agent", numerics)
+        for prefix, settings_type in planner_settings.items():
+            parse_settings(settings_type, prefix, planner_numerics)
     except SettingsError as e:
         raise TaskSpecError(str(e)) from None
     risk_data = numerics.get("task_risk", (0.0,))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from recede.server.planners import planner_prefixes
+from recede.server.planners import settings_by_prefix
 from recede.server.spec import load_mjcf, parse_task_spec
 from recede.server.task import Task
 
@@ -75,7 +75,7 @@ class PointTask(Task):
 def make_task(xml: str, cls: type[Task] = PointTask) -> Task:
     """Compiles an XML string into a task of class ``cls``."""
     spec, model = load_mjcf(xml=xml)
-    return cls(model, parse_task_spec(spec, model, planner_prefixes()))
+    return cls(model, parse_task_spec(spec, model, settings_by_prefix()))
 
 
 @pytest.fixture

@@ -102,7 +102,8 @@ def test_actuator_without_ctrlrange():
 
 @pytest.mark.parametrize("custom,message", [
     ('<numeric name="agent_horizn" data="1"/>', "unknown setting 'agent_horizn'; known"),
-    ('<numeric name="sampling_trajectoris" data="1"/>', None),
+    ('<numeric name="sampling_trajectoris" data="1"/>', "unknown setting 'sampling_trajectoris'"),
+    ('<numeric name="sampling_representation" data="3"/>', "must be one of 0 (zero)"),
     ('<numeric name="task_rsk" data="1"/>', "unknown setting 'task_rsk'"),
     ('<numeric name="agent_planner" data="-1"/>', "setting 'agent_planner' must be >= 0"),
     ('<numeric name="agent_integrator" data="7"/>', "must be one of"),
@@ -118,14 +119,6 @@ def test_actuator_without_ctrlrange():
     ('<text name="task_transition" data="A||B"/>', "distinct, non-empty mode names"),
 ])
 def test_setting_errors_name_the_setting(custom, message):
-    if message is None:  # planner settings are validated when an agent builds its planner
-        from recede.server.agent import Agent
-        from recede.server.errors import InvalidArgumentError
-
-        task = make_task(point_xml(custom=custom))
-        with pytest.raises(InvalidArgumentError, match="unknown setting 'sampling_trajectoris'"):
-            Agent(task)
-        return
     with pytest.raises(TaskSpecError) as e:
         make_task(point_xml(custom=custom))
     assert message in str(e.value)

@@ -27,9 +27,9 @@ _MJPC_PLANNER_NAMES = (
 )
 
 
-def planner_prefixes() -> tuple[str, ...]:
-    """The settings prefixes of all registered planners."""
-    return tuple(cls.prefix for cls in PLANNERS.values())
+def settings_by_prefix() -> dict[str, type]:
+    """The settings class of every registered planner, by settings prefix."""
+    return {cls.prefix: cls.settings_type for cls in PLANNERS.values()}
 
 
 def planner_class(which: str | int) -> type[Planner]:
@@ -71,6 +71,6 @@ __all__ = [
     "SamplingSettings",
     "Trajectory",
     "planner_class",
-    "planner_prefixes",
+    "settings_by_prefix",
     "planner_settings",
 ]
