@@ -145,7 +145,7 @@ def bench_iteration(agent: Agent, rounds: int, reps: int) -> dict:
     for _ in range(10):  # warm up: choose threads, fill caches, move off the start state
         agent.planner_step()
     B, T = planner.settings.trajectories, agent.settings.horizon_steps
-    nthread = engine.threads[(B, T)]
+    execution = engine.executions[(B, T)]
     model = agent.planning_model
     control, _, _, _, x0, _ = engine._buffers_for(B, T)
     control, x0 = control.copy(), x0.copy()
@@ -159,7 +159,7 @@ def bench_iteration(agent: Agent, rounds: int, reps: int) -> dict:
                 t0 = time.perf_counter()
                 agent.planner_step()
                 t1 = time.perf_counter()
-                engine._run(nthread, x0, control, out)
+                engine.run(execution, x0, control, out)
                 t2 = time.perf_counter()
                 np.copyto(control, engine._buffers_for(B, T)[0])  # replay this very batch next
                 np.copyto(x0, engine._buffers_for(B, T)[4])
@@ -175,7 +175,8 @@ def bench_iteration(agent: Agent, rounds: int, reps: int) -> dict:
     return {
         "trajectories": B,
         "steps": T,
-        "threads": max(nthread, 1),
+        "threads": execution.threads,
+        "execution": execution.strategy,
         "plan_ms": 1e3 * plan,
         "raw_ms": 1e3 * rawt,
         "mujoco_pool_ms": 1e3 * float(np.median(pool_times)),
@@ -221,13 +222,14 @@ def _markdown(results: dict) -> str:
         "",
         f"Target: ratio <= {TARGET_RATIO}.",
         "",
-        "| case | trajectories x steps | threads | iteration (ms) | raw rollout (ms) | ratio | "
+        "| case | trajectories x steps | threads (execution) | iteration (ms) | raw rollout (ms) | ratio | "
         "overhead (us) | MuJoCo pool, all CPUs (ms) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results["iteration"].items():
         lines.append(
-            f"| {name} | {r['trajectories']} x {r['steps']} | {r['threads']} | {r['plan_ms']:.3f} "
+            f"| {name} | {r['trajectories']} x {r['steps']} | {r['threads']} ({r['execution']}) | "
+            f"{r['plan_ms']:.3f} "
             f"| {r['raw_ms']:.3f} | {r['ratio']:.3f} | {r['overhead_us']:.0f} | "
             f"{r['mujoco_pool_ms']:.3f} |"
         )
@@ -270,7 +272,7 @@ def main() -> int:
             a, rounds, max(reps // 10, 5))
     for name, r in results["iteration"].items():
         print(f"  {name}: ratio {r['ratio']:.3f} ({r['plan_ms']:.3f} vs {r['raw_ms']:.3f} ms, "
-              f"{r['threads']} threads)", file=sys.stderr)
+              f"{r['threads']} threads, {r['execution']})", file=sys.stderr)
     print("demos", file=sys.stderr)
     results["demos"] = bench_demos()
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import time as _time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -36,34 +37,55 @@ def available_cpus() -> int:
         return os.cpu_count() or 1
 
 
+@dataclass(frozen=True)
+class Execution:
+    """How a batch is spread over threads.
+
+    Attributes:
+        strategy: ``"single"`` (the calling thread), ``"split"`` (the batch cut into contiguous
+            chunks that the caller and sleeping worker threads take in turn, each with a
+            single-threaded ``mujoco.rollout``) or ``"pool"`` (MuJoCo's own thread pool).
+        threads: threads taking part.
+    """
+
+    strategy: str
+    threads: int
+
+
+# On a tie the split is preferred: its idle workers sleep instead of spinning, which leaves the
+# cores to the planner's numpy work after the rollout. The pool must be this much faster to win.
+_POOL_MARGIN = 0.95
+# Chunks per thread in a split: more balance uneven rollouts, each costs a few microseconds.
+_CHUNKS_PER_THREAD = 4
+
+
 class RolloutEngine:
     """Rolls out batches of action sequences from one start state.
 
-    With ``N`` threads the batch is cut into ``N`` contiguous parts: the calling thread rolls out
-    the first and ``N - 1`` persistent worker threads the others, each with its own single-threaded
-    ``mujoco.rollout.Rollout`` (which releases the GIL). Idle workers sleep rather than spin, so
-    the planner's numpy work after a rollout has the cores to itself; with MuJoCo's own pool the
-    same work ran measurably slower on 2 cores. Buffers persist, so a call allocates nothing
-    large. With ``nthread=None`` the engine times one thread against all CPUs on the first batch
-    of each shape and keeps the faster: results are bit-identical either way, and on small batches
-    one thread wins because a hand-off costs more than it saves.
+    Buffers persist, so a call allocates nothing large. The first batch of each shape is timed
+    under each candidate :class:`Execution` (one thread; a split over all CPUs; MuJoCo's pool over
+    all CPUs) and the fastest is kept for that shape. Results are bit-identical whichever runs:
+    each rollout is independent. On small batches one thread often wins, because a hand-off costs
+    more than it saves.
 
     Not thread-safe: use one engine per planner.
 
     Args:
         model: the planning model.
-        nthread: threads per rollout (0 or 1: the calling thread only), None to choose by timing.
+        nthread: None to choose the thread count by timing; 0 or 1 for the calling thread only;
+            N for N threads (split or pool, chosen by timing).
     """
 
     def __init__(self, model: mujoco.MjModel, nthread: int | None = None):
         self.model = model
         self._ncpu = available_cpus()
         self._fixed_threads = nthread
-        self._threads_for_shape: dict[tuple[int, int], int] = {}
+        self._executions: dict[tuple[int, int], Execution] = {}
         nmax = max(self._ncpu, nthread or 0, 1)
         self._rollouts = [mj_rollout.Rollout(nthread=0) for _ in range(nmax)]
         self._datas = [[mujoco.MjData(model)] for _ in range(nmax)]
         self._workers: ThreadPoolExecutor | None = None
+        self._pools: dict[int, tuple[mj_rollout.Rollout, list[mujoco.MjData]]] = {}
         # The start vector: a reset MjData's full-physics state (plugin and history defaults),
         # with time, qpos, qvel and act overwritten from each start state.
         self._x0_template = np.empty(mujoco.mj_stateSize(model, FULLPHYSICS))
@@ -87,15 +109,18 @@ class RolloutEngine:
         self.nstate = mujoco.mj_stateSize(model, FULLPHYSICS)
 
     @property
-    def threads(self) -> dict[tuple[int, int], int]:
-        """The thread count chosen for each ``(B, T)`` seen so far."""
-        return dict(self._threads_for_shape)
+    def executions(self) -> dict[tuple[int, int], Execution]:
+        """The execution chosen for each ``(B, T)`` seen so far."""
+        return dict(self._executions)
 
     def close(self) -> None:
-        """Stops the worker threads."""
+        """Stops the worker threads and pools."""
         if self._workers is not None:
             self._workers.shutdown()
             self._workers = None
+        for pool, _ in self._pools.values():
+            pool.close()
+        self._pools.clear()
 
     def _buffers_for(self, B: int, T: int) -> tuple[np.ndarray, ...]:
         if (B, T) not in self._buffers:
@@ -124,41 +149,69 @@ class RolloutEngine:
             sensordata=sensordata[part],
         )
 
-    def _run(self, nthread: int, x0: np.ndarray, control: np.ndarray, out: tuple) -> None:
-        B = x0.shape[0]
-        n = min(max(nthread, 1), B)
-        if n == 1:
-            self._run_part(0, slice(0, B), x0, control, out)
-            return
-        if self._workers is None:
-            self._workers = ThreadPoolExecutor(
-                max_workers=len(self._rollouts) - 1, thread_name_prefix="recede-rollout")
-        bounds = [B * k // n for k in range(n + 1)]
-        futures = [
-            self._workers.submit(self._run_part, k, slice(bounds[k], bounds[k + 1]), x0, control,
-                                 out)
-            for k in range(1, n)
-        ]
-        self._run_part(0, slice(bounds[0], bounds[1]), x0, control, out)
-        for f in futures:
-            f.result()
+    def run(self, execution: Execution, x0: np.ndarray, control: np.ndarray, out: tuple) -> None:
+        """Runs ``mujoco.rollout`` on raw arrays (no knots, no failure checks).
 
-    def _choose_threads(self, B: int, T: int, x0: np.ndarray, control: np.ndarray, out) -> int:
-        if self._fixed_threads is not None:
-            return self._fixed_threads
-        if (B, T) not in self._threads_for_shape:
-            choice = 0
-            if self._ncpu > 1 and B > 1:
-                best = {}
-                for _ in range(3):
-                    for n in (0, self._ncpu):
-                        t0 = _time.perf_counter()
-                        self._run(n, x0, control, out)
-                        dt = _time.perf_counter() - t0
-                        best[n] = min(best.get(n, np.inf), dt)
-                choice = min(best, key=best.get)
-            self._threads_for_shape[(B, T)] = choice
-        return self._threads_for_shape[(B, T)]
+        Args:
+            execution: how to spread the batch.
+            x0: ``(B, nstate)`` start states.
+            control: ``(B, nstep, ncontrol)`` controls in this engine's control spec.
+            out: ``(state, sensordata, models)``: output arrays and ``B`` models.
+        """
+        B = x0.shape[0]
+        n = min(execution.threads, B)
+        if execution.strategy == "single" or n <= 1:
+            self._run_part(0, slice(0, B), x0, control, out)
+        elif execution.strategy == "pool":
+            if n not in self._pools:
+                self._pools[n] = (mj_rollout.Rollout(nthread=n),
+                                  [mujoco.MjData(self.model) for _ in range(n)])
+            pool, datas = self._pools[n]
+            state, sensordata, models = out
+            pool.rollout(models, datas, x0, control, control_spec=self._control_spec,
+                         skip_checks=True, nstep=control.shape[1], state=state,
+                         sensordata=sensordata)
+        else:
+            # Work sharing: the batch is cut into chunks that the caller and the workers take in
+            # turn, so the caller starts at once and nobody waits long for a late worker.
+            if self._workers is None:
+                self._workers = ThreadPoolExecutor(
+                    max_workers=len(self._rollouts) - 1, thread_name_prefix="recede-rollout")
+            nchunks = min(B, _CHUNKS_PER_THREAD * n)
+            bounds = [B * k // nchunks for k in range(nchunks + 1)]
+            chunks = iter(range(nchunks))
+
+            def take(k: int) -> None:
+                for c in chunks:  # next() on a shared iterator is atomic under the GIL
+                    self._run_part(k, slice(bounds[c], bounds[c + 1]), x0, control, out)
+
+            futures = [self._workers.submit(take, k) for k in range(1, n)]
+            take(0)
+            for f in futures:
+                f.result()
+
+    def _choose(self, B: int, T: int, x0: np.ndarray, control: np.ndarray, out) -> Execution:
+        if (B, T) in self._executions:
+            return self._executions[(B, T)]
+        n = self._ncpu if self._fixed_threads is None else max(self._fixed_threads, 1)
+        candidates = [Execution("single", 1)]
+        if n > 1 and B > 1:
+            if self._fixed_threads is not None:
+                candidates = []
+            candidates += [Execution("split", n), Execution("pool", n)]
+        best: dict[Execution, float] = {}
+        if len(candidates) > 1:
+            for _ in range(3):
+                for c in candidates:
+                    t0 = _time.perf_counter()
+                    self.run(c, x0, control, out)
+                    best[c] = min(best.get(c, np.inf), _time.perf_counter() - t0)
+            for c in candidates:
+                if c.strategy == "pool":
+                    best[c] /= _POOL_MARGIN
+        choice = min(best, key=best.get) if best else candidates[0]
+        self._executions[(B, T)] = choice
+        return choice
 
     def rollout(self, start: State, actions: np.ndarray) -> tuple[Rollout, np.ndarray]:
         """Rolls out ``B`` action sequences of ``T`` knots from ``start``.
@@ -187,8 +240,7 @@ class RolloutEngine:
         x0[:, self._qvel] = start.qvel
         x0[:, self._act] = start.act
         out = (state_out, sensor_out, models)
-        nthread = self._choose_threads(B, T, x0, control, out)
-        self._run(nthread, x0, control, out)
+        self.run(self._choose(B, T, x0, control, out), x0, control, out)
 
         knots[:, 0] = x0[0]
         knots[:, 1:] = state_out[:, :-1]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import make_task, point_xml
-from recede.server.rollout import RolloutEngine
+from recede.server.rollout import Execution, RolloutEngine
 from recede.server.state import State
 
 # A pendulum with an activation-dynamics actuator (act), framepos/velocimeter sensors, a mocap
@@ -113,12 +113,29 @@ def test_same_results_across_calls_and_thread_counts():
     np.testing.assert_array_equal(r0b.qpos, first)
 
 
-def test_threads_are_chosen_by_timing_and_remembered():
+def test_execution_is_chosen_by_timing_and_remembered():
     model = mujoco.MjModel.from_xml_string(PENDULUM_XML)
     engine = RolloutEngine(model)
     start = _start(model)
     engine.rollout(start, np.zeros((8, 10, 1)))
-    assert set(engine.threads) == {(8, 10)} and engine.threads[(8, 10)] >= 0
+    assert set(engine.executions) == {(8, 10)}
+    assert engine.executions[(8, 10)].strategy in ("single", "split", "pool")
+    assert RolloutEngine(model, nthread=0)._choose(8, 10, None, None, None) == Execution(
+        "single", 1)
+
+
+@pytest.mark.parametrize("strategy", ["single", "split", "pool"])
+def test_every_execution_gives_identical_results(strategy):
+    model = mujoco.MjModel.from_xml_string(PENDULUM_XML)
+    start = _start(model)
+    actions = np.random.default_rng(4).uniform(-1, 1, size=(7, 12, model.nu))
+    reference, _ = RolloutEngine(model, nthread=0).rollout(start, actions)
+    engine = RolloutEngine(model, nthread=2)
+    engine._executions[(7, 12)] = Execution(strategy, 2)
+    got, _ = engine.rollout(start, actions)
+    np.testing.assert_array_equal(got.qpos, reference.qpos)
+    np.testing.assert_array_equal(got.sensordata, reference.sensordata)
+    engine.close()
 
 
 def test_diverging_rollouts_are_marked_failed_without_raising():
