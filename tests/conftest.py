@@ -72,6 +72,16 @@ class PointTask(Task):
         return r
 
 
+def fd_gradient(f, x: np.ndarray, step: float) -> np.ndarray:
+    """Central finite-difference gradient of a scalar function (the oracle for derivatives)."""
+    g = np.zeros_like(x)
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = step
+        g[i] = (f(x + e) - f(x - e)) / (2 * step)
+    return g
+
+
 def make_task(xml: str, cls: type[Task] = PointTask) -> Task:
     """Compiles an XML string into a task of class ``cls``."""
     spec, model = load_mjcf(xml=xml)

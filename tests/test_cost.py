@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import fd_gradient
 from recede.server.cost import (
     evaluate,
     risk,
@@ -97,12 +98,7 @@ class _LinearResidual:
 
 
 def _fd_grad(f, z):
-    g = np.zeros_like(z)
-    for i in range(z.size):
-        e = np.zeros_like(z)
-        e[i] = _FD_STEP
-        g[i] = (f(z + e) - f(z - e)) / (2 * _FD_STEP)
-    return g
+    return fd_gradient(f, z, _FD_STEP)
 
 
 def _fd_hess(f, z):

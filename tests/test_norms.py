@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import fd_gradient
 from recede.server.norms import NORM_PARAMETER_COUNT, NormType, norm_derivatives, norm_value
 
 # Central differences with step 1e-6 are accurate to ~1e-9 relative on these smooth functions;
@@ -31,12 +32,7 @@ POINTS = [[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [1.0, 1.0], [-1.0, -1.0], [0.3, -
 
 
 def _fd_gradient(f, r):
-    g = np.zeros_like(r)
-    for i in range(r.size):
-        e = np.zeros_like(r)
-        e[i] = _FD_STEP
-        g[i] = (f(r + e) - f(r - e)) / (2 * _FD_STEP)
-    return g
+    return fd_gradient(f, r, _FD_STEP)
 
 
 def test_parameter_counts_cover_every_norm():
