@@ -120,18 +120,20 @@ def run_closed_loop(
     substeps = max(1, round(control_dt / model.opt.timestep))
     nsteps = max(1, math.ceil(duration / (substeps * model.opt.timestep) - 1e-9))
     terms = agent.task.spec.terms
-    rows: dict[str, list] = {k: [] for k in ClosedLoopLog.__dataclass_fields__}
+    fields = [k for k in ClosedLoopLog.__dataclass_fields__ if k != "parameters"]
+    rows: dict[str, list] = {k: [] for k in fields}
 
     def record() -> None:
         s = agent.state
         values = agent.cost_term_values()
+        row = [values[t.name] for t in terms]
         rows["time"].append(s.time)
         rows["qpos"].append(s.qpos)
         rows["qvel"].append(s.qvel)
         rows["ctrl"].append(agent.get_action())
         rows["mocap_pos"].append(s.mocap_pos)
-        rows["term_values"].append([values[t.name] for t in terms])
-        rows["cost"].append(agent.total_cost())
+        rows["term_values"].append(row)
+        rows["cost"].append(float(np.dot(agent.config.weights, row)))
         rows["mode"].append(agent.config.params.mode_index)
 
     start = _time.perf_counter()
@@ -148,7 +150,8 @@ def run_closed_loop(
     record()
     wall = _time.perf_counter() - start
 
-    log = ClosedLoopLog(**{k: np.array(v) for k, v in rows.items()})
+    log = ClosedLoopLog(**{k: np.array(v) for k, v in rows.items()},
+                        parameters=dict(agent.config.params))
     weights = agent.config.weights
     weighted = log.term_values * weights
     sim_time = float(log.time[-1] - log.time[0])

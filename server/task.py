@@ -17,7 +17,7 @@ they are reached) and ``success(log)`` (the task's own success criterion for ``r
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import mujoco
@@ -144,6 +144,7 @@ class ClosedLoopLog:
         term_values: ``(N, M)`` unweighted cost-term values.
         cost: ``(N,)`` weighted stage cost (no risk transform).
         mode: ``(N,)`` mode index.
+        parameters: the task parameters at the end of the run.
     """
 
     time: np.ndarray
@@ -154,6 +155,7 @@ class ClosedLoopLog:
     term_values: np.ndarray
     cost: np.ndarray
     mode: np.ndarray
+    parameters: Mapping[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

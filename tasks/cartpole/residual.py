@@ -45,8 +45,7 @@ class Cartpole(Task):
         hold = log.time >= log.time[-1] - _HOLD_S
         angle = np.angle(np.exp(1j * log.qpos[hold, self._hinge]))  # wrapped to (-pi, pi]
         worst_angle = float(np.max(np.abs(angle)))
-        # The goal is not logged; the task file's default is where the demo keeps it.
-        goal = {p.name: p.value for p in self.spec.parameters}["Goal"]
+        goal = log.parameters["Goal"]
         worst_offset = float(np.max(np.abs(log.qpos[hold, self._slider] - goal)))
         ok = worst_angle < _UPRIGHT_RAD and worst_offset < _CENTRED_M
         return Success(
