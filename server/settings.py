@@ -53,11 +53,6 @@ def setting(
     return dataclasses.field(default=default, metadata=meta)
 
 
-def describe(cls: type) -> list[tuple[str, Any, str]]:
-    """Lists ``(name, default, doc)`` for every setting of a settings class."""
-    return [(f.name, f.default, f.metadata["doc"]) for f in dataclasses.fields(cls)]
-
-
 def _convert(name: str, values: Sequence[float], meta: Mapping[str, Any]) -> Any:
     kind = meta["kind"]
     lo_count, hi_count = meta["count"]
@@ -116,17 +111,6 @@ def parse_settings(
         changes[key] = _convert(full, list(values), fields[key].metadata)
     start = base if base is not None else cls()
     return dataclasses.replace(start, **changes)
-
-
-def to_numerics(obj: Any, prefix: str) -> dict[str, tuple[float, ...]]:
-    """The inverse of :func:`parse_settings`: full names to numeric values."""
-    out = {}
-    for f in dataclasses.fields(obj):
-        v = getattr(obj, f.name)
-        out[f"{prefix}_{f.name}"] = tuple(float(x) for x in v) if isinstance(v, tuple) else (
-            float(v),
-        )
-    return out
 
 
 INTEGRATORS = {0: "Euler", 1: "RK4", 2: "implicit", 3: "implicitfast"}

@@ -76,24 +76,14 @@ def interpolation_matrix(
 def slope_matrix(node_times: np.ndarray) -> np.ndarray:
     """``(S, S)`` matrix ``D`` with finite-difference slopes ``m = D @ values`` (S >= 2)."""
     t = np.asarray(node_times, dtype=float)
-    S = t.shape[0]
-    inv = 1.0 / np.diff(t)  # (S-1,) inverse segment lengths
-    # Segment slopes as a matrix: G @ p = (p[k+1] - p[k]) / (t[k+1] - t[k]).
-    G = np.zeros((S - 1, S))
-    G[np.arange(S - 1), np.arange(S - 1)] = -inv
-    G[np.arange(S - 1), np.arange(1, S)] = inv
-    D = np.zeros((S, S))
-    D[0] = G[0]
-    D[-1] = G[-1]
-    if S > 2:
-        D[1:-1] = 0.5 * (G[:-1] + G[1:])
-    return D
+    return slopes(t, np.eye(t.shape[0]))
 
 
-def _slopes(times: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """``slope_matrix(times) @ values`` without building the matrix: ``(S, nu)`` slopes."""
+def slopes(times: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``(S, nu)`` finite-difference slopes of node values: one-sided at the ends, else the mean
+    of the two neighbouring segment slopes (S >= 2)."""
     g = (values[1:] - values[:-1]) / (times[1:] - times[:-1])[:, None]
-    m = np.empty_like(values)
+    m = np.empty_like(values, dtype=float)
     m[0], m[-1] = g[0], g[-1]
     m[1:-1] = 0.5 * (g[:-1] + g[1:])
     return m
@@ -142,7 +132,7 @@ class SplinePolicy:
         self.lower, self.upper = lower, upper
         # Cubic slopes depend only on the nodes: computed once, here.
         self._slopes = (
-            _slopes(self.times, self.values)
+            slopes(self.times, self.values)
             if self.kind is Interpolation.CUBIC and len(self.times) > 1 else None
         )
         for a in (self.times, self.values):
