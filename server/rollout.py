@@ -54,7 +54,9 @@ class Execution:
 
 # On a tie the split is preferred: its idle workers sleep instead of spinning, which leaves the
 # cores to the planner's numpy work after the rollout. The pool must be this much faster to win.
-_POOL_MARGIN = 0.95
+_POOL_MARGIN = 0.9
+# Timed runs of each candidate execution on the first batch of a shape (the minimum counts).
+_CALIBRATION_REPEATS = 5
 # Chunks per thread in a split: more balance uneven rollouts, each costs a few microseconds.
 _CHUNKS_PER_THREAD = 4
 
@@ -201,7 +203,7 @@ class RolloutEngine:
             candidates += [Execution("split", n), Execution("pool", n)]
         best: dict[Execution, float] = {}
         if len(candidates) > 1:
-            for _ in range(3):
+            for _ in range(_CALIBRATION_REPEATS):
                 for c in candidates:
                     t0 = _time.perf_counter()
                     self.run(c, x0, control, out)
