@@ -1,0 +1,87 @@
+"""The state's tangent space: ``x = (dq, qvel, act)`` with ``dq`` of size ``nv``, as MuJoCo's
+``mjd_transitionFD`` uses it. Free and ball joints carry quaternions in ``qpos``, so a position
+perturbation is an integration (``mj_integratePos``), vectorised here for batches of single-dof
+perturbations.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+_FREE, _BALL = int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL)
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton products of ``(..., 4)`` quaternions (w, x, y, z)."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+class DofPerturbation:
+    """Perturbs ``qpos`` along one dof at a time, as ``mj_integratePos`` with a unit velocity.
+
+    Args:
+        model: the model (its joints are read once).
+    """
+
+    def __init__(self, model: mujoco.MjModel):
+        self.nq, self.nv = model.nq, model.nv
+        # For each dof: the qpos index it shifts (linear dofs) or the quaternion's first index and
+        # the rotation axis (rotational dofs of ball and free joints; -1 otherwise).
+        self.linear = np.full(model.nv, -1)
+        self.quat = np.full(model.nv, -1)
+        self.axis = np.full(model.nv, -1)
+        for j in range(model.njnt):
+            kind, qadr, vadr = model.jnt_type[j], model.jnt_qposadr[j], model.jnt_dofadr[j]
+            if kind == _FREE:
+                self.linear[vadr:vadr + 3] = qadr + np.arange(3)
+                self.quat[vadr + 3:vadr + 6] = qadr + 3
+                self.axis[vadr + 3:vadr + 6] = np.arange(3)
+            elif kind == _BALL:
+                self.quat[vadr:vadr + 3] = qadr
+                self.axis[vadr:vadr + 3] = np.arange(3)
+            else:
+                self.linear[vadr] = qadr
+
+    def apply(self, qpos: np.ndarray, step: float) -> np.ndarray:
+        """Every single-dof perturbation of ``qpos`` by ``step``.
+
+        Args:
+            qpos: ``(..., nq)`` positions.
+            step: the perturbation (rad or m, along each dof).
+
+        Returns:
+            ``(nv, ..., nq)``: entry ``k`` is ``qpos`` integrated by ``step`` along dof ``k``.
+        """
+        out = np.repeat(qpos[None], self.nv, axis=0)
+        for k in range(self.nv):
+            if self.linear[k] >= 0:
+                out[k, ..., self.linear[k]] += step
+            else:
+                a = self.quat[k]
+                rot = np.zeros(4)
+                rot[0], rot[1 + self.axis[k]] = np.cos(0.5 * step), np.sin(0.5 * step)
+                q = _quat_mul(out[k, ..., a:a + 4], rot)
+                out[k, ..., a:a + 4] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        return out
+
+
+def state_difference(
+    model: mujoco.MjModel, qpos_ref: np.ndarray, qvel_ref: np.ndarray, act_ref: np.ndarray,
+    qpos: np.ndarray, qvel: np.ndarray, act: np.ndarray,
+) -> np.ndarray:
+    """``x - x_ref`` in the tangent space: ``(nv + nv + na,)``.
+
+    Positions are differenced on the configuration manifold (``mj_differentiatePos``), so free
+    and ball joints give angular differences, not quaternion differences.
+    """
+    dq = np.empty(model.nv)
+    mujoco.mj_differentiatePos(model, dq, 1.0, qpos_ref, qpos)
+    return np.concatenate([dq, qvel - qvel_ref, act - act_ref])
