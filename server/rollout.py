@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import os
 import time as _time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from mujoco import batch as mj_batch
 from mujoco import rollout as mj_rollout
 
 from recede.server.state import FULLPHYSICS, State, state_offsets
@@ -88,6 +90,7 @@ class RolloutEngine:
         self._datas = [[mujoco.MjData(model)] for _ in range(nmax)]
         self._workers: ThreadPoolExecutor | None = None
         self._pools: dict[int, tuple[mj_rollout.Rollout, list[mujoco.MjData]]] = {}
+        self._batches: dict[tuple[int], tuple[mj_batch.Batch, dict[str, np.ndarray]]] = {}
         # The start vector: a reset MjData's full-physics state (plugin and history defaults),
         # with time, qpos, qvel and act overwritten from each start state.
         self._x0_template = np.empty(mujoco.mj_stateSize(model, FULLPHYSICS))
@@ -262,6 +265,67 @@ class RolloutEngine:
             mocap_pos=start.mocap_pos,
             mocap_quat=start.mocap_quat,
             userdata=start.userdata,
+            sensor_slices=self._sensor_slices,
+        )
+        return rollout, failed
+
+    def closed_loop(
+        self,
+        start: State,
+        nbatch: int,
+        T: int,
+        controller: Callable[[int, np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+    ) -> tuple[Rollout, np.ndarray]:
+        """Rolls out ``nbatch`` copies of a feedback controller from ``start``, ``T`` knots.
+
+        A feedback policy needs each action from the state it produced, so this steps all copies
+        together with ``mujoco.batch`` (in C, the GIL released), calling ``controller`` once per
+        step with the whole batch's state: the loop is over time, the work inside is vectorised
+        over the batch. Alignment and failure detection are those of :meth:`rollout`.
+
+        Args:
+            start: the start state.
+            nbatch: number of copies ``B``.
+            T: knots per copy.
+            controller: ``(knot, qpos (B, nq), qvel (B, nv), act (B, na)) -> ctrl (B, nu)``,
+                called for knots ``0 .. T-2``; the terminal knot repeats the last action.
+
+        Returns:
+            ``(rollout, failed)`` as :meth:`rollout`; the arrays are fresh (not reused).
+        """
+        m = self.model
+        key = (nbatch,)
+        if key not in self._batches:
+            b = mj_batch.Batch(m, nbatch, nthread=1)
+            self._batches[key] = (b, {f: b.bind(f) for f in (
+                "time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "userdata",
+                "sensordata", "qacc_warmstart")})
+        batch, f = self._batches[key]
+        f["time"][:] = start.time
+        f["qpos"][:] = start.qpos
+        f["qvel"][:] = start.qvel
+        f["act"][:] = start.act
+        f["mocap_pos"][:] = start.mocap_pos
+        f["mocap_quat"][:] = start.mocap_quat
+        f["userdata"][:] = start.userdata
+        f["qacc_warmstart"][:] = 0.0  # as a fresh rollout
+        B = nbatch
+        time = np.empty((B, T))
+        qpos, qvel, act = np.empty((B, T, m.nq)), np.empty((B, T, m.nv)), np.empty((B, T, m.na))
+        ctrl, sensors = np.empty((B, T, m.nu)), np.empty((B, T, m.nsensordata))
+        for k in range(T):
+            time[:, k], qpos[:, k], qvel[:, k], act[:, k] = f["time"], f["qpos"], f["qvel"], f["act"]
+            ctrl[:, k] = controller(k, qpos[:, k], qvel[:, k], act[:, k]) if k < T - 1 else (
+                ctrl[:, k - 1] if k else controller(0, qpos[:, 0], qvel[:, 0], act[:, 0]))
+            f["ctrl"][:] = ctrl[:, k]
+            batch.step()
+            sensors[:, k] = f["sensordata"]  # computed at (x_k, u_k) inside this step
+        expected_end = start.time + T * m.opt.timestep
+        failed = ~(np.abs(f["time"] - expected_end) <= 0.5 * m.opt.timestep)
+        failed |= ~np.isfinite(qpos).all(axis=(1, 2))
+        rollout = Rollout(
+            time=time, qpos=qpos, qvel=qvel, act=act, ctrl=ctrl, sensordata=sensors,
+            mocap_pos=start.mocap_pos, mocap_quat=start.mocap_quat, userdata=start.userdata,
             sensor_slices=self._sensor_slices,
         )
         return rollout, failed

@@ -24,8 +24,21 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ], axis=-1)
 
 
+def _quat_log(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors ``(..., 3)`` of unit quaternions ``(..., 4)`` (shortest rotation)."""
+    q = np.where(q[..., :1] < 0.0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1)
+    angle = 2.0 * np.arctan2(s, q[..., 0])
+    scale = np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
+    return v * scale[..., None]
+
+
 class DofPerturbation:
-    """Perturbs ``qpos`` along one dof at a time, as ``mj_integratePos`` with a unit velocity.
+    """Positions on the configuration manifold: single-dof integration and differences.
+
+    ``apply`` perturbs ``qpos`` along one dof at a time, as ``mj_integratePos`` with a unit
+    velocity; ``difference`` is ``mj_differentiatePos`` for batches.
 
     Args:
         model: the model (its joints are read once).
@@ -70,6 +83,27 @@ class DofPerturbation:
                 rot[0], rot[1 + self.axis[k]] = np.cos(0.5 * step), np.sin(0.5 * step)
                 q = _quat_mul(out[k, ..., a:a + 4], rot)
                 out[k, ..., a:a + 4] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        return out
+
+    def difference(self, qpos_ref: np.ndarray, qpos: np.ndarray) -> np.ndarray:
+        """``qpos - qpos_ref`` in the tangent space, as ``mj_differentiatePos`` with dt = 1.
+
+        Args:
+            qpos_ref: ``(..., nq)`` reference positions.
+            qpos: ``(..., nq)`` positions (broadcast against ``qpos_ref``).
+
+        Returns:
+            ``(..., nv)`` differences; rotations as local-frame rotation vectors.
+        """
+        shape = np.broadcast_shapes(qpos_ref.shape, qpos.shape)[:-1]
+        out = np.empty(shape + (self.nv,))
+        linear = self.linear >= 0
+        out[..., linear] = (qpos - qpos_ref)[..., self.linear[linear]]
+        for a in np.unique(self.quat[self.quat >= 0]):
+            ref = qpos_ref[..., a:a + 4] * np.array([1.0, -1.0, -1.0, -1.0])  # conjugate
+            rel = _quat_mul(ref, qpos[..., a:a + 4])
+            dofs = np.flatnonzero(self.quat == a)
+            out[..., dofs] = _quat_log(rel)
         return out
 
 

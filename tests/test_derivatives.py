@@ -241,3 +241,19 @@ def test_rk4_is_rejected_naming_the_setting():
     task = make_task(ARM_XML.replace('integrator="Euler"', 'integrator="RK4"'), ArmTask)
     with pytest.raises(InvalidArgumentError, match="agent_integrator"):
         DerivativeEngine(task, task.model)
+
+
+def test_batched_position_difference_matches_mj_differentiatePos(arm):
+    task, start = arm
+    model = task.model
+    rng = np.random.default_rng(5)
+    qpos = np.empty((4, model.nq))
+    for i in range(4):
+        q = start.qpos.copy()
+        mujoco.mj_integratePos(model, q, rng.normal(size=model.nv), 0.7)
+        qpos[i] = q
+    got = DofPerturbation(model).difference(start.qpos, qpos)
+    for i in range(4):
+        expected = np.empty(model.nv)
+        mujoco.mj_differentiatePos(model, expected, 1.0, start.qpos, qpos[i])
+        np.testing.assert_allclose(got[i], expected, atol=1e-12)

@@ -153,3 +153,31 @@ def test_diverging_rollouts_are_marked_failed_without_raising():
     actions[1] = 1.0
     rollout, failed = RolloutEngine(model, nthread=0).rollout(start, actions)
     np.testing.assert_array_equal(failed, [False, True, False])
+
+
+def test_closed_loop_matches_mj_step_with_feedback():
+    model = mujoco.MjModel.from_xml_string(PENDULUM_XML)
+    start = _start(model)
+    gains = np.array([[0.5], [-0.3], [1.0]])
+
+    def law(k, qpos, qvel, g):
+        return np.clip(-g * qpos[:, :1] - 0.1 * qvel[:, :1] + 0.01 * k, -1, 1)
+
+    def controller(k, qpos, qvel, act):
+        return law(k, qpos, qvel, gains)
+
+    rollout, failed = RolloutEngine(model).closed_loop(start, 3, 12, controller)
+    assert not failed.any()
+    data = mujoco.MjData(model)
+    for b in range(3):
+        mujoco.mj_resetData(model, data)
+        start.to_data(data)
+        for k in range(12):
+            np.testing.assert_array_equal(rollout.qpos[b, k], data.qpos)
+            np.testing.assert_array_equal(rollout.time[b, k], data.time)
+            u = law(k, data.qpos[None], data.qvel[None], gains[b])[0] if k < 11 \
+                else rollout.ctrl[b, 10]
+            data.ctrl[:] = u
+            np.testing.assert_array_equal(rollout.ctrl[b, k], u)
+            mujoco.mj_step(model, data)
+            np.testing.assert_array_equal(rollout.sensordata[b, k], data.sensordata)

@@ -1,0 +1,221 @@
+"""The iLQG backward pass: a Riccati recursion with regularisation and box-constrained actions.
+
+Given the linearised dynamics ``dx' = A dx + B du`` and the quadratic cost model along a nominal
+trajectory (:class:`~recede.server.derivatives.Derivatives`), it computes per step an action change
+``k_t`` and a feedback gain ``K_t`` (``du = k_t + K_t dx``) that minimise the local model, and the
+expected change of the total return. Actions are bounded: each step solves a box QP by projected
+Newton, and a clamped action gets a zero row of feedback, since it cannot respond to the state.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from recede.server.cost import CostDerivatives
+
+# Projected-Newton settings (as Tassa et al. 2014 and MJPC's mju_boxQP).
+_BOXQP_MAX_ITERATIONS = 100
+_BOXQP_MIN_GRADIENT = 1e-8
+_BOXQP_MIN_RELATIVE_IMPROVEMENT = 1e-8
+_BOXQP_STEP_DECREASE = 0.6
+_BOXQP_MIN_STEP = 1e-22
+_BOXQP_ARMIJO = 0.1
+
+
+class Regularization(enum.IntEnum):
+    """Where the backward pass adds ``mu`` (MJPC's ``ilqg_regularization_type``)."""
+
+    CONTROL = 0  # Quu + mu I
+    STATE_CONTROL = 1  # Qxu + mu A^T B, Quu + mu B^T B
+    VALUE = 2  # Vxx + mu I inside Qxu and Quu
+    NONE = 3
+
+
+@dataclass(frozen=True)
+class BoxQPResult:
+    """Solution of ``min 1/2 x^T H x + g^T x`` subject to ``lower <= x <= upper``.
+
+    Attributes:
+        x: ``(n,)`` the minimiser.
+        free: ``(n,)`` True where no bound is active.
+        cholesky: lower Cholesky factor of ``H`` on the free set (None if nothing is free).
+    """
+
+    x: np.ndarray
+    free: np.ndarray
+    cholesky: np.ndarray | None
+
+
+def box_qp(
+    H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, x0: np.ndarray | None = None
+) -> BoxQPResult | None:
+    """Projected-Newton box QP.
+
+    Args:
+        H: ``(n, n)`` symmetric Hessian.
+        g: ``(n,)`` gradient.
+        lower: ``(n,)`` lower bounds.
+        upper: ``(n,)`` upper bounds (``lower <= upper``).
+        x0: warm start (clamped into the box); zeros if None.
+
+    Returns:
+        The solution, or None if ``H`` is not positive definite on the free set.
+    """
+    n = g.shape[0]
+    x = np.clip(np.zeros(n) if x0 is None else x0, lower, upper)
+    value = 0.5 * x @ H @ x + g @ x
+    free = np.ones(n, dtype=bool)
+    L = None
+    for _ in range(_BOXQP_MAX_ITERATIONS):
+        grad = g + H @ x
+        clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
+        new_free = ~clamped
+        if not new_free.any():
+            return BoxQPResult(x, new_free, None)
+        if L is None or not np.array_equal(new_free, free):
+            try:
+                L = np.linalg.cholesky(H[np.ix_(new_free, new_free)])
+            except np.linalg.LinAlgError:
+                return None
+        free = new_free
+        if np.linalg.norm(grad[free]) < _BOXQP_MIN_GRADIENT:
+            break
+        # Newton step on the free set, with the clamped coordinates held.
+        grad_free = g[free] + H[np.ix_(free, ~free)] @ x[~free]
+        target = -np.linalg.solve(L.T, np.linalg.solve(L, grad_free))
+        step = np.zeros(n)
+        step[free] = target - x[free]
+        sdotg = step @ grad
+        if sdotg >= 0:
+            break  # no descent left
+        alpha = 1.0
+        while True:
+            candidate = np.clip(x + alpha * step, lower, upper)
+            new_value = 0.5 * candidate @ H @ candidate + g @ candidate
+            if (new_value - value) / (alpha * sdotg) > _BOXQP_ARMIJO:
+                break
+            alpha *= _BOXQP_STEP_DECREASE
+            if alpha < _BOXQP_MIN_STEP:
+                candidate, new_value = x, value
+                break
+        improvement = value - new_value
+        x, value = candidate, new_value
+        if improvement < _BOXQP_MIN_RELATIVE_IMPROVEMENT * abs(value):
+            break
+    grad = g + H @ x
+    free = ~(((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0)))
+    try:
+        L = np.linalg.cholesky(H[np.ix_(free, free)]) if free.any() else None
+    except np.linalg.LinAlgError:
+        return None
+    return BoxQPResult(x, free, L)
+
+
+@dataclass(frozen=True)
+class BackwardPass:
+    """Result of a successful backward pass over ``T`` knots.
+
+    Attributes:
+        k: ``(T-1, nu)`` action changes.
+        K: ``(T-1, nu, nx)`` feedback gains.
+        expected: ``(2,)`` terms of the expected change of the return:
+            ``alpha * expected[0] + alpha**2 * expected[1]`` for step size ``alpha``.
+        Vx: ``(nx,)`` value gradient at the first knot.
+        Vxx: ``(nx, nx)`` value Hessian at the first knot.
+    """
+
+    k: np.ndarray
+    K: np.ndarray
+    expected: np.ndarray
+    Vx: np.ndarray
+    Vxx: np.ndarray
+
+
+def backward_pass(
+    A: np.ndarray,
+    B: np.ndarray,
+    cost: CostDerivatives,
+    actions: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    mu: float,
+    regularization: Regularization = Regularization.CONTROL,
+    limits: bool = True,
+) -> BackwardPass | None:
+    """One Riccati recursion along a nominal trajectory.
+
+    The terminal knot's action repeats the last action, so its action derivatives join those of
+    step ``T-2``.
+
+    Args:
+        A: ``(T-1, nx, nx)`` dynamics Jacobians in the state.
+        B: ``(T-1, nx, nu)`` dynamics Jacobians in the action.
+        cost: ``(T, ...)`` cost derivatives per knot (of the total return's terms).
+        actions: ``(T-1, nu)`` nominal actions (for the bounds on the changes).
+        lower: ``(nu,)`` lower action bounds.
+        upper: ``(nu,)`` upper action bounds.
+        mu: regularisation (>= 0).
+        regularization: where ``mu`` enters.
+        limits: respect the action bounds (box QP) or not (plain Cholesky).
+
+    Returns:
+        The pass, or None where a regularised ``Quu`` was not positive definite (raise ``mu``).
+    """
+    T = cost.x.shape[0]
+    nx, nu = B.shape[1], B.shape[2]
+    k = np.zeros((T - 1, nu))
+    K = np.zeros((T - 1, nu, nx))
+    expected = np.zeros(2)
+    Vx, Vxx = cost.x[-1].copy(), cost.xx[-1].copy()
+    eye_u, eye_x = np.eye(nu), np.eye(nx)
+    for t in range(T - 2, -1, -1):
+        At, Bt = A[t], B[t]
+        Qx = cost.x[t] + At.T @ Vx
+        Qu = cost.u[t] + Bt.T @ Vx
+        Qxx = cost.xx[t] + At.T @ Vxx @ At
+        VB = Vxx @ Bt
+        Qxu = cost.xu[t] + At.T @ VB
+        Quu = cost.uu[t] + Bt.T @ VB
+        if t == T - 2:  # the terminal knot acts with u_{T-2} too
+            cxu_T = cost.xu[-1]
+            Qu = Qu + cost.u[-1]
+            Quu = Quu + cost.uu[-1] + Bt.T @ cxu_T + cxu_T.T @ Bt
+            Qxu = Qxu + At.T @ cxu_T
+        if regularization is Regularization.CONTROL:
+            Qxu_r, Quu_r = Qxu, Quu + mu * eye_u
+        elif regularization is Regularization.STATE_CONTROL:
+            Qxu_r, Quu_r = Qxu + mu * At.T @ Bt, Quu + mu * Bt.T @ Bt
+        elif regularization is Regularization.VALUE:
+            VBr = (Vxx + mu * eye_x) @ Bt
+            Qxu_r = Qxu + (At.T @ VBr - At.T @ VB)
+            Quu_r = Quu + (Bt.T @ VBr - Bt.T @ VB)
+        else:
+            Qxu_r, Quu_r = Qxu, Quu
+        Quu_r = 0.5 * (Quu_r + Quu_r.T)
+        if limits:
+            qp = box_qp(Quu_r, Qu, lower - actions[t], upper - actions[t], k[t + 1] if t < T - 2
+                        else None)
+            if qp is None:
+                return None
+            kt = qp.x
+            Kt = np.zeros((nu, nx))
+            if qp.cholesky is not None:
+                L = qp.cholesky
+                rhs = Qxu_r[:, qp.free].T  # (nfree, nx)
+                Kt[qp.free] = -np.linalg.solve(L.T, np.linalg.solve(L, rhs))
+        else:
+            try:
+                L = np.linalg.cholesky(Quu_r)
+            except np.linalg.LinAlgError:
+                return None
+            sol = -np.linalg.solve(L.T, np.linalg.solve(L, np.column_stack([Qu, Qxu_r.T])))
+            kt, Kt = sol[:, 0], sol[:, 1:]
+        k[t], K[t] = kt, Kt
+        expected += (kt @ Qu, 0.5 * kt @ Quu @ kt)
+        Vx = Qx + Kt.T @ Quu @ kt + Kt.T @ Qu + Qxu @ kt
+        Vxx = Qxx + Kt.T @ Quu @ Kt + Qxu @ Kt + Kt.T @ Qxu.T
+        Vxx = 0.5 * (Vxx + Vxx.T)
+    return BackwardPass(k, K, expected, Vx, Vxx)
