@@ -213,6 +213,8 @@ def backward_pass(
                 return None
             sol = -np.linalg.solve(L.T, np.linalg.solve(L, np.column_stack([Qu, Qxu_r.T])))
             kt, Kt = sol[:, 0], sol[:, 1:]
+        if not (np.isfinite(kt).all() and np.isfinite(Kt).all()):
+            return None
         k[t], K[t] = kt, Kt
         expected += (kt @ Qu, 0.5 * kt @ Quu @ kt)
         Vx = Qx + Kt.T @ Quu @ kt + Kt.T @ Qu + Qxu @ kt

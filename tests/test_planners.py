@@ -29,10 +29,11 @@ def test_same_seed_same_plan(planner):
     np.testing.assert_array_equal(plans[0][0], plans[1][0])
     np.testing.assert_array_equal(plans[0][1], plans[1][1])
     assert plans[0][2] == plans[1][2]
-    other = _agent(planner, seed=8)
-    for _ in range(3):
-        other.planner_step()
-    assert not np.array_equal(other.get_action(), plans[0][0])
+    if PLANNERS[planner].stochastic:  # the seed matters only to planners that sample
+        other = _agent(planner, seed=8)
+        for _ in range(3):
+            other.planner_step()
+        assert not np.array_equal(other.get_action(), plans[0][0])
 
 
 @pytest.mark.parametrize("planner", NAMES)
@@ -77,11 +78,11 @@ def test_interface_and_trajectory_shapes(planner):
 @pytest.mark.parametrize("planner", NAMES)
 def test_failed_rollouts_are_handled(planner):
     class Explodes(PointTask):
-        """Non-finite residuals for any rollout that pushes x positive: those must lose."""
+        """Non-finite residuals for any rollout that pushes x beyond 0.5 (the goal wants more)."""
 
         def residual(self, rollout, params):
             r = super().residual(rollout, params)
-            r[rollout.ctrl[..., 0].max(axis=1) > 0.0] = np.nan
+            r[rollout.ctrl[..., 0].max(axis=1) > 0.5] = np.nan
             return r
 
     agent = _agent(planner, task=make_task(point_xml(), Explodes))
@@ -89,7 +90,7 @@ def test_failed_rollouts_are_handled(planner):
         stats = agent.planner_step()
         assert np.isfinite(stats.best_return)
     assert stats.failed > 0
-    assert np.all(agent.best_trajectory().actions[:, 0] <= 0.0)
+    assert np.all(agent.best_trajectory().actions[:, 0] <= 0.5)
 
 
 @pytest.mark.parametrize("planner", NAMES)
@@ -137,7 +138,8 @@ def test_sampling_second_exploration_value():
 
 def test_planner_lookup():
     assert planner_class("Sampling") is SamplingPlanner and planner_class(0) is SamplingPlanner
-    with pytest.raises(NotFoundError, match=r"planner index '2 \(ilqg\)' not found; available: 0"):
-        planner_class(2)
-    with pytest.raises(NotFoundError, match="planner 'mppi' not found; available: sampling"):
+    assert planner_class("iLQG") is PLANNERS["ilqg"] and planner_class(2) is PLANNERS["ilqg"]
+    with pytest.raises(NotFoundError, match=r"planner index '3 \(ilqs\)' not found; available: 0"):
+        planner_class(3)
+    with pytest.raises(NotFoundError, match="planner 'mppi' not found; available: sampling, ilqg"):
         planner_class("mppi")

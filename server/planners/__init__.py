@@ -13,12 +13,14 @@ from recede.server.planners.base import (
     Policy,
     Trajectory,
 )
+from recede.server.planners.ilqg import ILQGPlanner, ILQGSettings
 from recede.server.planners.sampling import SamplingPlanner, SamplingSettings
 from recede.server.settings import parse_settings
 
 #: Registered planners by name. MJPC's indices (``agent_planner``) are each class's ``index``.
 PLANNERS: dict[str, type[Planner]] = {
     SamplingPlanner.name: SamplingPlanner,
+    ILQGPlanner.name: ILQGPlanner,
 }
 
 # MJPC's planner list, so an ``agent_planner`` index that we do not offer yet is named.
@@ -63,6 +65,8 @@ def planner_settings(
 
 __all__ = [
     "PLANNERS",
+    "ILQGPlanner",
+    "ILQGSettings",
     "IterationStats",
     "Planner",
     "PlanningProblem",

@@ -17,17 +17,20 @@ for an iteration and the previous policy stays exactly as it was.
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import mujoco
 import numpy as np
 
 if TYPE_CHECKING:
+    from recede.server.cost import Evaluation
     from recede.server.parameters import CostConfig
     from recede.server.rollout import RolloutEngine
     from recede.server.state import State
-    from recede.server.task import Task
+    from recede.server.spec import TraceSensor
+    from recede.server.task import Rollout, Task
 
 
 @dataclass(frozen=True)
@@ -111,6 +114,7 @@ class IterationStats:
         rollouts: candidate rollouts run.
         rollout_seconds: wall time in physics.
         total_seconds: wall time of the whole iteration.
+        phases: wall time of each phase of the iteration (s), by name.
     """
 
     iteration: int
@@ -122,6 +126,24 @@ class IterationStats:
     rollouts: int
     rollout_seconds: float
     total_seconds: float
+    phases: Mapping[str, float] = field(default_factory=dict)
+
+
+def trajectory_of(
+    rollout: Rollout, b: int, evaluation: Evaluation, traces: Sequence[TraceSensor]
+) -> Trajectory:
+    """Copies rollout ``b`` of a scored batch into a :class:`Trajectory`."""
+    T = rollout.shape[1]
+    columns = [tr.adr + k for tr in traces for k in range(3)]
+    return Trajectory(
+        times=rollout.time[b].copy(),
+        states=np.concatenate([rollout.qpos[b], rollout.qvel[b], rollout.act[b]], axis=-1),
+        actions=rollout.ctrl[b, :-1].copy(),
+        costs=evaluation.costs[b].copy(),
+        term_values=evaluation.term_values[b].copy(),
+        traces=rollout.sensordata[b][:, columns].reshape(T, len(traces), 3),
+        total_return=float(evaluation.returns[b]),
+    )
 
 
 class Planner(abc.ABC):
@@ -132,8 +154,13 @@ class Planner(abc.ABC):
         index: MJPC's ``agent_planner`` index.
         prefix: settings prefix in MJCF numerics.
         settings_type: the frozen settings dataclass.
+        stochastic: whether iterations draw random numbers (from the seeded ``rng``).
+        differentiable: whether planning needs a differentiable model (``agent_differentiable``
+            then defaults on).
     """
 
+    stochastic: ClassVar[bool] = False
+    differentiable: ClassVar[bool] = False
     name: ClassVar[str]
     index: ClassVar[int]
     prefix: ClassVar[str]

@@ -17,7 +17,13 @@ import numpy as np
 
 from recede.server.cost import evaluate
 from recede.server.parameters import CostConfig
-from recede.server.planners.base import IterationStats, Planner, PlanningProblem, Trajectory
+from recede.server.planners.base import (
+    IterationStats,
+    Planner,
+    PlanningProblem,
+    Trajectory,
+    trajectory_of,
+)
 from recede.server.settings import setting
 from recede.server.spline import Interpolation, SplinePolicy, interpolation_matrix, node_times
 from recede.server.state import State
@@ -52,6 +58,7 @@ class SamplingPlanner(Planner):
     index = 0
     prefix = "sampling"
     settings_type = SamplingSettings
+    stochastic = True
 
     def __init__(self, problem: PlanningProblem, settings: SamplingSettings, rng: np.random.Generator):
         super().__init__(problem, settings, rng)
@@ -65,8 +72,6 @@ class SamplingPlanner(Planner):
         self._knot_matrix = interpolation_matrix(self._node_offsets, knots, kind)  # (T-1, S)
         self._noise_scale = np.full((settings.trajectories, 1, 1), settings.exploration[0]) * (
             0.5 * (problem.ctrl_upper - problem.ctrl_lower))
-        traces = problem.task.spec.traces
-        self._trace_columns = np.array([tr.adr + k for tr in traces for k in range(3)], dtype=int)
         self.reset()
 
     def _empty_policy(self, initial_action: np.ndarray | None, time: float = 0.0) -> SplinePolicy:
@@ -152,18 +157,7 @@ class SamplingPlanner(Planner):
         if np.isfinite(ev.returns[winner]):
             self._previous = self._policy
             self._policy = SplinePolicy(nodes, values[winner], kind, lo, hi)
-            traces = rollout.sensordata[winner][:, self._trace_columns].reshape(T, -1, 3)
-            self._best = Trajectory(
-                times=rollout.time[winner].copy(),
-                states=np.concatenate(
-                    [rollout.qpos[winner], rollout.qvel[winner], rollout.act[winner]], axis=-1
-                ),
-                actions=actions[winner, :-1].copy(),
-                costs=ev.costs[winner].copy(),
-                term_values=ev.term_values[winner].copy(),
-                traces=traces,
-                total_return=float(ev.returns[winner]),
-            )
+            self._best = trajectory_of(rollout, winner, ev, p.task.spec.traces)
         # else: every candidate failed; keep the current plan.
         self._iteration += 1
         best, nominal_return = float(ev.returns[winner]), float(ev.returns[0])
@@ -177,4 +171,5 @@ class SamplingPlanner(Planner):
             rollouts=N,
             rollout_seconds=rollout_seconds,
             total_seconds=_time.perf_counter() - t_begin,
+            phases={"rollout": rollout_seconds},
         )
