@@ -38,6 +38,11 @@ from recede.server.task import Rollout, Task
 # Step of the residual's central differences: the residual is pure numpy without physics, so
 # the error is round-off (~1e-16 / 1e-6) plus O(step^2) curvature.
 RESIDUAL_STEP = 1e-6
+_S = mujoco.mjtState
+# What a knot sets before differencing (in mjtState bit order, as mj_setState lays it out).
+_KNOT_STATE = int(_S.mjSTATE_TIME | _S.mjSTATE_QPOS | _S.mjSTATE_QVEL | _S.mjSTATE_ACT
+                  | _S.mjSTATE_CTRL | _S.mjSTATE_MOCAP_POS | _S.mjSTATE_MOCAP_QUAT
+                  | _S.mjSTATE_USERDATA)
 
 
 @dataclass(frozen=True)
@@ -124,19 +129,12 @@ class DerivativeEngine:
             self._workers.shutdown()
             self._workers = None
 
-    def _transition(self, k: int, knots: np.ndarray, traj: Rollout, out: tuple) -> None:
+    def _transition(self, k: int, knots: np.ndarray, states: np.ndarray, out: tuple) -> None:
         m, d = self.model, self._datas[k]
         A, B, C, D = out
-        T = traj.shape[1]
+        T = states.shape[0]
         for t in knots:
-            d.time = traj.time[0, t]
-            d.qpos[:] = traj.qpos[0, t]
-            d.qvel[:] = traj.qvel[0, t]
-            d.act[:] = traj.act[0, t]
-            d.ctrl[:] = traj.ctrl[0, t]
-            d.mocap_pos[:] = traj.mocap_pos[0, t]
-            d.mocap_quat[:] = traj.mocap_quat[0, t]
-            d.userdata[:] = traj.userdata[0, t]
+            mujoco.mj_setState(m, d, states[t], _KNOT_STATE)
             d.qacc_warmstart[:] = 0.0  # as a rollout starts: results do not depend on history
             last = t == T - 1  # the terminal knot needs only sensor Jacobians
             mujoco.mjd_transitionFD(
@@ -151,12 +149,16 @@ class DerivativeEngine:
         A, B = np.zeros((T, nx, nx)), np.zeros((T, nx, nu))
         C, D = np.zeros((T, ns, nx)), np.zeros((T, ns, nu))
         knots = evaluated_knots(T, self.skip)
+        states = np.concatenate([
+            traj.time[0, :, None], traj.qpos[0], traj.qvel[0], traj.act[0], traj.ctrl[0],
+            traj.mocap_pos[0].reshape(T, -1), traj.mocap_quat[0].reshape(T, -1), traj.userdata[0],
+        ], axis=1)  # laid out as _KNOT_STATE, in mjtState bit order
         parts = np.array_split(knots, self.nthread)
         futures = [
-            self._workers.submit(self._transition, k, parts[k], traj, (A, B, C, D))
+            self._workers.submit(self._transition, k, parts[k], states, (A, B, C, D))
             for k in range(1, len(parts)) if len(parts[k])
         ] if self._workers is not None else []
-        self._transition(0, parts[0], traj, (A, B, C, D))
+        self._transition(0, parts[0], states, (A, B, C, D))
         for f in futures:
             f.result()
         if len(knots) < T:

@@ -195,24 +195,23 @@ def backward_pass(
         else:
             Qxu_r, Quu_r = Qxu, Quu
         Quu_r = 0.5 * (Quu_r + Quu_r.T)
-        if limits:
-            qp = box_qp(Quu_r, Qu, lower - actions[t], upper - actions[t], k[t + 1] if t < T - 2
-                        else None)
+        try:
+            np.linalg.cholesky(Quu_r)  # positive definite, or this pass fails
+            sol = -np.linalg.solve(Quu_r, np.column_stack([Qu, Qxu_r.T]))
+            kt, Kt = sol[:, 0], sol[:, 1:]
+        except np.linalg.LinAlgError:
+            if not limits:
+                return None
+            kt = None
+        du_lo, du_hi = lower - actions[t], upper - actions[t]
+        if limits and (kt is None or np.any(kt < du_lo) or np.any(kt > du_hi)):
+            qp = box_qp(Quu_r, Qu, du_lo, du_hi, k[t + 1] if t < T - 2 else None)
             if qp is None:
                 return None
-            kt = qp.x
-            Kt = np.zeros((nu, nx))
-            if qp.cholesky is not None:
-                L = qp.cholesky
-                rhs = Qxu_r[:, qp.free].T  # (nfree, nx)
-                Kt[qp.free] = -np.linalg.solve(L.T, np.linalg.solve(L, rhs))
-        else:
-            try:
-                L = np.linalg.cholesky(Quu_r)
-            except np.linalg.LinAlgError:
-                return None
-            sol = -np.linalg.solve(L.T, np.linalg.solve(L, np.column_stack([Qu, Qxu_r.T])))
-            kt, Kt = sol[:, 0], sol[:, 1:]
+            kt, Kt = qp.x, np.zeros((nu, nx))
+            f = qp.free
+            if f.any():
+                Kt[f] = -np.linalg.solve(Quu_r[np.ix_(f, f)], Qxu_r[:, f].T)
         if not (np.isfinite(kt).all() and np.isfinite(Kt).all()):
             return None
         k[t], K[t] = kt, Kt

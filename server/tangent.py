@@ -62,6 +62,10 @@ class DofPerturbation:
                 self.axis[vadr:vadr + 3] = np.arange(3)
             else:
                 self.linear[vadr] = qadr
+        #: First qpos index of every quaternion (ball and free joints).
+        self.quaternions = np.unique(self.quat[self.quat >= 0])
+        self._linear_dofs = np.flatnonzero(self.linear >= 0)
+        self._quat_dofs = [np.flatnonzero(self.quat == a) for a in self.quaternions]
 
     def apply(self, qpos: np.ndarray, step: float) -> np.ndarray:
         """Every single-dof perturbation of ``qpos`` by ``step``.
@@ -95,15 +99,15 @@ class DofPerturbation:
         Returns:
             ``(..., nv)`` differences; rotations as local-frame rotation vectors.
         """
+        if not len(self.quaternions):  # hinges and slides only: a plain difference
+            return qpos - qpos_ref
         shape = np.broadcast_shapes(qpos_ref.shape, qpos.shape)[:-1]
         out = np.empty(shape + (self.nv,))
-        linear = self.linear >= 0
-        out[..., linear] = (qpos - qpos_ref)[..., self.linear[linear]]
-        for a in np.unique(self.quat[self.quat >= 0]):
+        lin = self._linear_dofs
+        out[..., lin] = (qpos - qpos_ref)[..., self.linear[lin]]
+        for a, dofs in zip(self.quaternions, self._quat_dofs):
             ref = qpos_ref[..., a:a + 4] * np.array([1.0, -1.0, -1.0, -1.0])  # conjugate
-            rel = _quat_mul(ref, qpos[..., a:a + 4])
-            dofs = np.flatnonzero(self.quat == a)
-            out[..., dofs] = _quat_log(rel)
+            out[..., dofs] = _quat_log(_quat_mul(ref, qpos[..., a:a + 4]))
         return out
 
 

@@ -101,36 +101,51 @@ class FeedbackPolicy:
         """``(K, nu)`` nominal actions (no feedback)."""
         return self.nominal.actions(times)
 
-    def _reference(self, time: float) -> tuple[np.ndarray, ...]:
+    def schedule(self, times: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The policy's terms at ``(K,)`` times, interpolated linearly between knots.
+
+        Returns:
+            ``u_nominal (K, nu)``, reference ``qpos (K, nq)`` (quaternions renormalised),
+            ``qvel (K, nv)``, ``act (K, na)`` and gains ``(K, nu, nx)``.
+        """
         t = self.times
-        i = int(min(max(t.searchsorted(time, side="right") - 1, 0), len(t) - 2))
-        s = min(max((time - t[i]) / (t[i + 1] - t[i]), 0.0), 1.0)
+        T = len(t)
+        i = np.minimum(np.maximum(t.searchsorted(times, side="right") - 1, 0), T - 2)
+        s = np.minimum(np.maximum((times - t[i]) / (t[i + 1] - t[i]), 0.0), 1.0)[:, None]
         qpos = (1 - s) * self.qpos[i] + s * self.qpos[i + 1]
-        for a in np.unique(self._tangent.quat[self._tangent.quat >= 0]):
-            qpos[a:a + 4] /= np.linalg.norm(qpos[a:a + 4])
+        for a in self._tangent.quaternions:
+            qpos[:, a:a + 4] /= np.linalg.norm(qpos[:, a:a + 4], axis=1, keepdims=True)
         qvel = (1 - s) * self.qvel[i] + s * self.qvel[i + 1]
         act = (1 - s) * self.act[i] + s * self.act[i + 1]
-        j = min(i, len(self.gains) - 1)
-        gain = self.gains[j] if j + 1 >= len(self.gains) or s == 0.0 else (
-            (1 - s) * self.gains[j] + s * self.gains[j + 1])
-        return qpos, qvel, act, gain
+        # Gains live on the T-1 action knots: interpolate there, holding the last.
+        j = np.minimum(i, T - 2)
+        j1 = np.minimum(j + 1, T - 2)
+        gains = (1 - s[:, :, None]) * self.gains[j] + s[:, :, None] * self.gains[j1]
+        return self.nominal.actions(times), qpos, qvel, act, gains
 
     def feedback_actions(
         self, time: float, qpos: np.ndarray, qvel: np.ndarray, act: np.ndarray,
         scale: np.ndarray | float = 1.0,
     ) -> np.ndarray:
         """``(B, nu)`` actions for a batch of states at one time, feedback scaled per row."""
-        ref_qpos, ref_qvel, ref_act, gain = self._reference(time)
-        dx = np.concatenate([self._tangent.difference(ref_qpos, qpos), qvel - ref_qvel,
-                             act - ref_act], axis=-1)
-        u = self.nominal.actions(np.array([time]))[0] + np.asarray(scale)[..., None] * (dx @ gain.T)
-        return np.minimum(np.maximum(u, self.lower), self.upper)
+        u, ref_qpos, ref_qvel, ref_act, gain = (a[0] for a in self.schedule(np.array([time])))
+        return feedback(self._tangent, u, ref_qpos, ref_qvel, ref_act, gain, qpos, qvel, act,
+                        scale, self.lower, self.upper)
 
     def action(self, time: float, state: State | None = None) -> np.ndarray:
         """``(nu,)`` the action at ``time``; with a state, the feedback term is added."""
         if state is None:
             return self.nominal.action(time)
         return self.feedback_actions(time, state.qpos[None], state.qvel[None], state.act[None])[0]
+
+
+def feedback(tangent, u, ref_qpos, ref_qvel, ref_act, gain, qpos, qvel, act, scale, lower,
+             upper) -> np.ndarray:
+    """``clip(u + scale K (x - x_ref))`` for a batch of states ``(B, .)``: ``(B, nu)``."""
+    dx = np.concatenate([tangent.difference(ref_qpos, qpos), qvel - ref_qvel, act - ref_act],
+                        axis=-1)
+    out = u + np.asarray(scale)[..., None] * (dx @ gain.T)
+    return np.minimum(np.maximum(out, lower), upper)
 
 
 def _log_steps(n: int, smallest: float) -> np.ndarray:
@@ -205,9 +220,11 @@ class ILQGPlanner(Planner):
         policy = self._policy
         if isinstance(policy, FeedbackPolicy):
             scales = _log_steps(N, s.min_linesearch_step)
+            plan = policy.schedule(start.time + np.arange(T) * dt)
             nominal, failed = p.engine.closed_loop(
                 start, N, T,
-                lambda k, q, v, a: policy.feedback_actions(start.time + k * dt, q, v, a, scales))
+                lambda k, q, v, a: feedback(self._tangent, *(x[k] for x in plan), q, v, a,
+                                            scales, lo, hi))
         else:
             actions = policy.actions(start.time + np.arange(T) * dt)[None]
             nominal, failed = p.engine.rollout(start, actions)
@@ -249,10 +266,9 @@ class ILQGPlanner(Planner):
         tangent = self._tangent
 
         def controller(k: int, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
-            dx = np.concatenate([tangent.difference(ref_q[k], q), v - ref_v[k], a - ref_a[k]],
-                                axis=-1)
-            u = u_nom[k] + steps[:, None] * bp.k[k] + dx @ bp.K[k].T
-            return np.minimum(np.maximum(u, lo), hi)
+            u = u_nom[k] + steps[:, None] * bp.k[k]
+            return feedback(tangent, u, ref_q[k], ref_v[k], ref_a[k], bp.K[k], q, v, a, 1.0,
+                            lo, hi)
 
         trial, failed = p.engine.closed_loop(start, N, T, controller)
         ev_trial = self._score(trial, failed, config)
