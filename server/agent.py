@@ -141,6 +141,13 @@ class Agent:
         self.planning_model.opt.timestep = self.settings.timestep
         if self.settings.integrator >= 0:
             self.planning_model.opt.integrator = self.settings.integrator
+        if self.settings.differentiable == 1 or (
+            self.settings.differentiable == -1 and cls.differentiable
+        ):
+            # Smoother contact impedance makes finite-difference derivatives informative (MJPC's
+            # MakeDifferentiable); only the planning copy changes, never the plant.
+            for field in ("geom_solimp", "jnt_solimp", "pair_solimp"):
+                getattr(self.planning_model, field)[:, 0] = 0.0
         problem = PlanningProblem(
             task=self.task,
             model=self.planning_model,

@@ -130,6 +130,12 @@ class AgentSettings:
         doc="integrator of the planning model (-1 keeps the model's)",
     )
 
+    differentiable: int = setting(
+        -1, kind=int, choices={-1: "the planner's default", 0: "off", 1: "on"},
+        doc="soften contacts in the planning model (solimp[0] = 0), as MJPC; derivative "
+        "planners default on",
+    )
+
     @property
     def horizon_steps(self) -> int:
         """Number of knots ``T``: ``int(horizon / timestep + 1)``, clamped to ``[2, 512]``."""

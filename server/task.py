@@ -99,6 +99,17 @@ class Rollout:
             which = self._sensor_slices[which]
         return self.sensordata[..., which]
 
+    def row(self, b: int) -> Rollout:
+        """Rollout ``b`` as a ``(1, T)`` rollout with its own arrays (detached from buffers)."""
+        pick = slice(b, b + 1)
+        return Rollout(
+            time=self.time[pick].copy(), qpos=self.qpos[pick].copy(), qvel=self.qvel[pick].copy(),
+            act=self.act[pick].copy(), ctrl=self.ctrl[pick].copy(),
+            sensordata=self.sensordata[pick].copy(), mocap_pos=self.mocap_pos[0, 0].copy(),
+            mocap_quat=self.mocap_quat[0, 0].copy(), userdata=self.userdata[0, 0].copy(),
+            sensor_slices=self._sensor_slices,
+        )
+
     @classmethod
     def from_data(cls, model: mujoco.MjModel, data: mujoco.MjData) -> Rollout:
         """A ``(1, 1)`` rollout holding one forwarded ``MjData``: residuals at the current state."""

@@ -205,7 +205,7 @@ def test_setting_overrides():
     assert agent.settings.horizon_steps == 11 and agent.config.risk == 0.5
     for bad, message in [({"sampling_trajectories": 0}, "must be >= 1"),
                          ({"agent_horizon": -1}, "must be > 0"),
-                         ({"gradient_spline_points": 3}, "unknown setting 'gradient_spline_points'"),
+                         ({"cem_elites": 3}, "unknown setting 'cem_elites'"),
                          ({"sampling_foo": 1}, "unknown setting 'sampling_foo'")]:
         with pytest.raises(InvalidArgumentError, match=message):
             Agent(make_task(point_xml()), settings=bad)
@@ -241,3 +241,13 @@ def test_actions_readable_while_planning(agent):
         stop.set()
         thread.join(timeout=10)
     assert not errors
+
+
+def test_differentiable_planning_model():
+    for planner, setting, softened in [("ilqg", None, True), ("gradient", None, True),
+                                       ("sampling", None, False), ("ilqg", 0, False),
+                                       ("sampling", 1, True)]:
+        settings = None if setting is None else {"agent_differentiable": setting}
+        agent = Agent(make_task(point_xml()), planner=planner, settings=settings)
+        assert (agent.planning_model.geom_solimp[:, 0] == 0).all() == softened, planner
+        assert (agent.model.geom_solimp[:, 0] > 0).all()  # the plant is never changed

@@ -109,7 +109,7 @@ def test_return_gradient_matches_finite_differences(arm, risk):
     u = np.random.default_rng(0).uniform(-0.5, 0.5, size=(T - 1, nu))
     engine = RolloutEngine(model, nthread=0)
     rollout, _ = engine.rollout(start, np.concatenate([u, u[-1:]])[None])
-    nominal = _detached(rollout)
+    nominal = rollout.row(0)
     d = DerivativeEngine(task, model, centered=True).compute(nominal, config)
     du, dx0 = return_gradient(d)
 
@@ -143,16 +143,6 @@ def test_return_gradient_matches_finite_differences(arm, risk):
     np.testing.assert_allclose(dx0, fd_x, atol=_GRAD_TOL * np.abs(fd_x).max(), err_msg="dJ/dx0")
 
 
-def _detached(rollout):
-    """A (1, T) rollout detached from the engine's reusable buffers."""
-    return Rollout(
-        time=rollout.time.copy(), qpos=rollout.qpos.copy(), qvel=rollout.qvel.copy(),
-        act=rollout.act.copy(), ctrl=rollout.ctrl.copy(), sensordata=rollout.sensordata.copy(),
-        mocap_pos=rollout.mocap_pos[0, 0].copy(), mocap_quat=rollout.mocap_quat[0, 0].copy(),
-        userdata=rollout.userdata[0, 0].copy(), sensor_slices=rollout._sensor_slices,
-    )
-
-
 def test_residual_jacobians_match_differences_through_physics(arm):
     # dr/dx from the batched residual difference with linearised sensors equals the difference
     # of residuals recomputed after mj_forward at perturbed states.
@@ -160,7 +150,7 @@ def test_residual_jacobians_match_differences_through_physics(arm):
     model = task.model
     config = CostConfig.defaults(task.spec)
     rollout, _ = RolloutEngine(model, nthread=0).rollout(start, np.full((1, 3, 3), 0.1))
-    traj = _detached(rollout)
+    traj = rollout.row(0)
     engine = DerivativeEngine(task, model, centered=True)
     _, _, C, D = engine.transition_jacobians(traj)
     r, rx, ru = engine.residual_jacobians(traj, C, D, config.params)
@@ -218,7 +208,7 @@ def test_skipped_knots_are_interpolated(arm):
     np.testing.assert_array_equal(evaluated_knots(10, 2), [0, 3, 6, 8, 9])
     np.testing.assert_array_equal(evaluated_knots(10, 0), np.arange(10))
     rollout, _ = RolloutEngine(model, nthread=0).rollout(start, np.full((1, 10, 3), 0.2))
-    traj = _detached(rollout)
+    traj = rollout.row(0)
     full = DerivativeEngine(task, model).transition_jacobians(traj)
     skipped = DerivativeEngine(task, model, skip=2).transition_jacobians(traj)
     for M_full, M_skip in zip(full, skipped):
@@ -230,7 +220,7 @@ def test_skipped_knots_are_interpolated(arm):
 def test_threads_give_identical_derivatives(arm):
     task, start = arm
     rollout, _ = RolloutEngine(task.model, nthread=0).rollout(start, np.full((1, 8, 3), 0.1))
-    traj = _detached(rollout)
+    traj = rollout.row(0)
     one = DerivativeEngine(task, task.model, nthread=1).transition_jacobians(traj)
     two = DerivativeEngine(task, task.model, nthread=2).transition_jacobians(traj)
     for a, b in zip(one, two):

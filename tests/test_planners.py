@@ -78,11 +78,11 @@ def test_interface_and_trajectory_shapes(planner):
 @pytest.mark.parametrize("planner", NAMES)
 def test_failed_rollouts_are_handled(planner):
     class Explodes(PointTask):
-        """Non-finite residuals for any rollout that pushes x beyond 0.5 (the goal wants more)."""
+        """Non-finite residuals for any rollout that pushes x beyond 0.1 (the goal wants more)."""
 
         def residual(self, rollout, params):
             r = super().residual(rollout, params)
-            r[rollout.ctrl[..., 0].max(axis=1) > 0.5] = np.nan
+            r[rollout.ctrl[..., 0].max(axis=1) > 0.1] = np.nan
             return r
 
     agent = _agent(planner, task=make_task(point_xml(), Explodes))
@@ -90,7 +90,7 @@ def test_failed_rollouts_are_handled(planner):
         stats = agent.planner_step()
         assert np.isfinite(stats.best_return)
     assert stats.failed > 0
-    assert np.all(agent.best_trajectory().actions[:, 0] <= 0.5)
+    assert np.all(agent.best_trajectory().actions[:, 0] <= 0.1)
 
 
 @pytest.mark.parametrize("planner", NAMES)
@@ -141,5 +141,5 @@ def test_planner_lookup():
     assert planner_class("iLQG") is PLANNERS["ilqg"] and planner_class(2) is PLANNERS["ilqg"]
     with pytest.raises(NotFoundError, match=r"planner index '3 \(ilqs\)' not found; available: 0"):
         planner_class(3)
-    with pytest.raises(NotFoundError, match="planner 'mppi' not found; available: sampling, ilqg"):
+    with pytest.raises(NotFoundError, match="planner 'mppi' not found; available: sampling, gradient, ilqg"):
         planner_class("mppi")

@@ -13,6 +13,7 @@ from recede.server.planners.base import (
     Policy,
     Trajectory,
 )
+from recede.server.planners.gradient import GradientPlanner, GradientSettings
 from recede.server.planners.ilqg import ILQGPlanner, ILQGSettings
 from recede.server.planners.sampling import SamplingPlanner, SamplingSettings
 from recede.server.settings import parse_settings
@@ -20,6 +21,7 @@ from recede.server.settings import parse_settings
 #: Registered planners by name. MJPC's indices (``agent_planner``) are each class's ``index``.
 PLANNERS: dict[str, type[Planner]] = {
     SamplingPlanner.name: SamplingPlanner,
+    GradientPlanner.name: GradientPlanner,
     ILQGPlanner.name: ILQGPlanner,
 }
 
@@ -65,6 +67,8 @@ def planner_settings(
 
 __all__ = [
     "PLANNERS",
+    "GradientPlanner",
+    "GradientSettings",
     "ILQGPlanner",
     "ILQGSettings",
     "IterationStats",

@@ -41,7 +41,6 @@ from recede.server.settings import setting
 from recede.server.spline import Interpolation, SplinePolicy
 from recede.server.state import State
 from recede.server.tangent import DofPerturbation
-from recede.server.task import Rollout
 
 # Regularisation schedule (MJPC's): bounds, start, factor, retries of a failed backward pass.
 _MU_MIN, _MU_MAX, _MU_START, _MU_FACTOR = 1e-6, 1e6, 1.0, 2.0
@@ -203,7 +202,7 @@ class ILQGPlanner(Planner):
             self._rate * factor, factor)
         self.regularization = min(max(self.regularization * self._rate, _MU_MIN), _MU_MAX)
 
-    def _score(self, rollout: Rollout, failed: np.ndarray, config: CostConfig):
+    def _score(self, rollout, failed: np.ndarray, config: CostConfig):
         residual = self.problem.task.residuals(rollout, config.params)
         return evaluate(self.problem.task.spec.terms, config.weights, config.risk, residual,
                         failed)
@@ -236,7 +235,7 @@ class ILQGPlanner(Planner):
         if not math.isfinite(nominal_return):
             return self._stats(t_begin, nominal_return, nominal_return, 0, int(ev.failed.sum()),
                                rollouts, phases)
-        traj = _row(nominal, best)
+        traj = nominal.row(best)
         u_nom = traj.ctrl[0, :-1]
 
         # 2. Derivatives along the nominal.
@@ -291,7 +290,7 @@ class ILQGPlanner(Planner):
             self._scale_regularization(_MU_FACTOR)
 
         # 5. Publish the winner with the new gains.
-        win = _row(source, index)
+        win = source.row(index)
         self._previous = self._policy
         self._policy = FeedbackPolicy(
             tangent, win.time[0], win.qpos[0], win.qvel[0], win.act[0], win.ctrl[0, :-1], bp.K,
@@ -317,18 +316,6 @@ class ILQGPlanner(Planner):
             total_seconds=_time.perf_counter() - t_begin,
             phases=dict(phases),
         )
-
-
-def _row(rollout: Rollout, b: int) -> Rollout:
-    """Rollout ``b`` of a batch as a ``(1, T)`` rollout with its own arrays."""
-    pick = slice(b, b + 1)
-    return Rollout(
-        time=rollout.time[pick].copy(), qpos=rollout.qpos[pick].copy(),
-        qvel=rollout.qvel[pick].copy(), act=rollout.act[pick].copy(),
-        ctrl=rollout.ctrl[pick].copy(), sensordata=rollout.sensordata[pick].copy(),
-        mocap_pos=rollout.mocap_pos[0, 0].copy(), mocap_quat=rollout.mocap_quat[0, 0].copy(),
-        userdata=rollout.userdata[0, 0].copy(), sensor_slices=rollout._sensor_slices,
-    )
 
 
 __all__ = ["FeedbackPolicy", "ILQGPlanner", "ILQGSettings"]

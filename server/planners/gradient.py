@@ -1,0 +1,181 @@
+"""Gradient descent on a spline of actions (MJPC's "Gradient" planner).
+
+Each iteration resamples the current plan at the current time onto ``S`` nodes ``theta``, rolls
+it out, and computes the gradient of the total return with respect to the actions at the knots
+by a backward (adjoint) pass over the trajectory's derivatives
+(:func:`recede.server.derivatives.return_gradient`). The spline is linear in its nodes, so the
+gradient with respect to the nodes is exact: ``dJ/dtheta = W^T dJ/du`` with ``W`` the
+interpolation matrix from nodes to knot actions. A line search over step sizes
+``alpha = 1 .. min_linesearch_step`` (log-spaced) and 0 rolls all candidates
+``clip(theta + alpha delta)`` out in one batch; the best non-failed candidate wins.
+
+The direction ``delta`` is the negative gradient scaled so that its largest entry, relative to
+its actuator's half control range, is 1: at ``alpha = 1`` some node moves by half its range.
+MJPC steps along the raw gradient, whose useful step sizes then depend on the cost's scale (its
+README's known limitation); the scaled direction makes the line search's range fit every task.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass
+
+import numpy as np
+
+from recede.server.cost import evaluate
+from recede.server.derivatives import DerivativeEngine, return_gradient
+from recede.server.parameters import CostConfig
+from recede.server.planners.base import (
+    IterationStats,
+    Planner,
+    PlanningProblem,
+    Trajectory,
+    trajectory_of,
+)
+from recede.server.settings import setting
+from recede.server.spline import Interpolation, SplinePolicy, interpolation_matrix, node_times
+from recede.server.state import State
+
+
+@dataclass(frozen=True)
+class GradientSettings:
+    """The ``gradient_*`` settings."""
+
+    trajectories: int = setting(32, kind=int, lower=2, upper=512,
+                                doc="line-search candidates per iteration")
+    spline_points: int = setting(10, kind=int, lower=1, upper=512, doc="spline nodes of the plan")
+    representation: int = setting(1, kind=int, choices={0: "zero", 1: "linear", 2: "cubic"},
+                                  doc="spline interpolation")
+    derivative_skip: int = setting(
+        0, kind=int, lower=0, doc="differentiate every (skip+1)-th knot, interpolate the rest")
+    fd_epsilon: float = setting(1e-6, lower=0.0, lower_open=True,
+                                doc="finite-difference step of mjd_transitionFD")
+    fd_centered: bool = setting(False, kind=bool, doc="centred (1) or forward (0) differences")
+    min_linesearch_step: float = setting(1e-6, lower=0.0, lower_open=True, upper=1.0,
+                                         doc="smallest line-search step (of half the range)")
+
+
+class GradientPlanner(Planner):
+    """Gradient descent with an exact spline gradient and a batched line search."""
+
+    name = "gradient"
+    index = 1
+    prefix = "gradient"
+    settings_type = GradientSettings
+    differentiable = True
+
+    def __init__(self, problem: PlanningProblem, settings: GradientSettings,
+                 rng: np.random.Generator):
+        super().__init__(problem, settings, rng)
+        self.derivatives = DerivativeEngine(
+            problem.task, problem.model, epsilon=settings.fd_epsilon,
+            centered=settings.fd_centered, skip=settings.derivative_skip)
+        kind = Interpolation(settings.representation)
+        self._node_offsets = node_times(0.0, problem.duration, settings.spline_points, kind)
+        knots = np.arange(problem.horizon_steps - 1) * problem.timestep
+        self._knot_matrix = interpolation_matrix(self._node_offsets, knots, kind)  # (T-1, S)
+        n = settings.trajectories
+        self._steps = np.append(np.logspace(0.0, math.log10(settings.min_linesearch_step), n - 1),
+                                0.0)
+        self.reset()
+
+    def reset(self, initial_action: np.ndarray | None = None) -> None:
+        p = self.problem
+        times, values = ([], np.zeros((0, p.model.nu))) if initial_action is None else (
+            [0.0], np.asarray(initial_action, float)[None])
+        self._policy = SplinePolicy(times, values, self.settings.representation, p.ctrl_lower,
+                                    p.ctrl_upper)
+        self._previous = self._policy
+        self._best: Trajectory | None = None
+        self._iteration = 0
+
+    @property
+    def policy(self) -> SplinePolicy:
+        return self._policy
+
+    @property
+    def previous_policy(self) -> SplinePolicy:
+        return self._previous
+
+    def best_trajectory(self) -> Trajectory | None:
+        return self._best
+
+    def close(self) -> None:
+        super().close()
+        self.derivatives.close()
+
+    def _actions(self, values: np.ndarray) -> np.ndarray:
+        """``(B, T, nu)`` knot actions of node values ``(B, S, nu)``; the last repeats."""
+        p = self.problem
+        out = np.empty((values.shape[0], p.horizon_steps, p.model.nu))
+        np.matmul(self._knot_matrix, values, out=out[:, :-1])
+        np.clip(out[:, :-1], p.ctrl_lower, p.ctrl_upper, out=out[:, :-1])
+        out[:, -1] = out[:, -2]
+        return out
+
+    def optimize(self, start: State, config: CostConfig) -> IterationStats:
+        t_begin = _time.perf_counter()
+        p, s = self.problem, self.settings
+        lo, hi = p.ctrl_lower, p.ctrl_upper
+        terms = p.task.spec.terms
+        phases: dict[str, float] = {}
+
+        # 1. Nominal: the plan resampled at the current time, rolled out.
+        t0 = _time.perf_counter()
+        nodes = start.time + self._node_offsets
+        theta = self._policy.actions(nodes)  # (S, nu)
+        rollout, failed = p.engine.rollout(start, self._actions(theta[None]))
+        ev = evaluate(terms, config.weights, config.risk, p.task.residuals(rollout, config.params),
+                      failed)
+        nominal_return = float(ev.returns[0])
+        phases["nominal"] = _time.perf_counter() - t0
+        self._iteration += 1
+        if not math.isfinite(nominal_return):
+            return self._stats(t_begin, nominal_return, nominal_return, 0, 1, 1, phases)
+        traj = rollout.row(0)
+
+        # 2. The exact gradient with respect to the nodes.
+        t0 = _time.perf_counter()
+        d = self.derivatives.compute(traj, config)
+        du, _ = return_gradient(d)
+        grad = self._knot_matrix.T @ du  # (S, nu)
+        phases["derivatives"] = _time.perf_counter() - t0
+        phases["derivatives.transition"] = d.transition_seconds
+        half_range = 0.5 * (hi - lo)
+        largest = np.abs(grad / half_range).max()
+        if not (np.isfinite(grad).all() and largest > 0.0):
+            return self._stats(t_begin, nominal_return, nominal_return, 0, 0, 1, phases)
+        direction = -grad / largest  # the largest node step at alpha = 1 is half its range
+
+        # 3. Line search: every step size in one batch.
+        t0 = _time.perf_counter()
+        values = np.clip(theta[None] + self._steps[:, None, None] * direction[None], lo, hi)
+        trial, failed = p.engine.rollout(start, self._actions(values))
+        ev = evaluate(terms, config.weights, config.risk, p.task.residuals(trial, config.params),
+                      failed)
+        winner = int(np.argmin(ev.returns))
+        phases["linesearch"] = _time.perf_counter() - t0
+        best = float(ev.returns[winner])
+        if best > nominal_return or not math.isfinite(best):
+            winner = len(self._steps) - 1  # the alpha = 0 candidate: the nominal itself
+            best = float(ev.returns[winner])
+        self._previous = self._policy
+        self._policy = SplinePolicy(nodes, values[winner], s.representation, lo, hi)
+        self._best = trajectory_of(trial, winner, ev, p.task.spec.traces)
+        return self._stats(t_begin, best, nominal_return, winner, int(ev.failed.sum()),
+                           1 + len(self._steps), phases)
+
+    def _stats(self, t_begin, best, nominal, winner, nfailed, rollouts, phases) -> IterationStats:
+        return IterationStats(
+            iteration=self._iteration,
+            best_return=best,
+            nominal_return=nominal,
+            improvement=max(nominal - best, 0.0) if math.isfinite(nominal) else 0.0,
+            winner=winner,
+            failed=nfailed,
+            rollouts=rollouts,
+            rollout_seconds=phases.get("nominal", 0.0) + phases.get("linesearch", 0.0),
+            total_seconds=_time.perf_counter() - t_begin,
+            phases=dict(phases),
+        )

@@ -1,0 +1,58 @@
+"""Gradient descent: the exact spline gradient, and closed-loop reaching on the particle."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import make_task, point_xml
+from recede.server.agent import Agent
+from recede.server.cost import evaluate
+from recede.server.derivatives import return_gradient
+
+# Centred differences of J in the node values (step 1e-5) against W^T dJ/du from centred
+# mjd_transitionFD: both are accurate to ~1e-8 of the gradient's scale on the point mass.
+_GRAD_TOL = 1e-5
+
+
+def test_node_gradient_is_exact():
+    agent = Agent(make_task(point_xml()), planner="gradient",
+                  settings={"gradient_fd_centered": 1, "gradient_representation": 2})
+    planner = agent.planner
+    p, start, config = planner.problem, agent.state, agent.config
+    rng = np.random.default_rng(0)
+    theta = rng.uniform(-0.5, 0.5, size=(planner.settings.spline_points, 2))
+
+    def returns(values):
+        rollout, failed = p.engine.rollout(start, planner._actions(values))
+        r = p.task.residuals(rollout, config.params)
+        return evaluate(p.task.spec.terms, config.weights, config.risk, r, failed).returns
+
+    rollout, _ = p.engine.rollout(start, planner._actions(theta[None]))
+    d = planner.derivatives.compute(rollout.row(0), config)
+    grad = planner._knot_matrix.T @ return_gradient(d)[0]
+    step = 1e-5
+    batch = np.repeat(theta[None], 2 * theta.size, axis=0)
+    for k in range(theta.size):
+        batch[2 * k].flat[k] += step
+        batch[2 * k + 1].flat[k] -= step
+    J = returns(batch)
+    fd = ((J[0::2] - J[1::2]) / (2 * step)).reshape(theta.shape)
+    np.testing.assert_allclose(grad, fd, atol=_GRAD_TOL * np.abs(fd).max())
+
+
+def test_gradient_reaches_the_goal_from_rest():
+    # As iLQG: within about a centimetre of the goal, one iteration per 0.01 s plant step.
+    agent = Agent(make_task(point_xml()), planner="gradient")
+    goal = agent.state.mocap_pos[0, :2]
+    for _ in range(150):
+        agent.planner_step()
+        agent.step()
+    assert np.linalg.norm(agent.state.qpos - goal) < 0.015
+
+
+def test_gradient_converges_at_a_fixed_state():
+    agent = Agent(make_task(point_xml()), planner="gradient")
+    returns = [agent.planner_step().best_return for _ in range(20)]
+    assert all(b <= a + 1e-12 for a, b in zip(returns, returns[1:]))
+    assert returns[-1] == pytest.approx(returns[-2], rel=1e-5)
