@@ -41,18 +41,19 @@ class BoxQPResult:
     Attributes:
         x: ``(n,)`` the minimiser.
         free: ``(n,)`` True where no bound is active.
-        cholesky: lower Cholesky factor of ``H`` on the free set (None if nothing is free).
     """
 
     x: np.ndarray
     free: np.ndarray
-    cholesky: np.ndarray | None
 
 
 def box_qp(
     H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, x0: np.ndarray | None = None
 ) -> BoxQPResult | None:
     """Projected-Newton box QP.
+
+    Each iteration fixes the coordinates whose bound is active (at the bound, gradient pointing
+    out), takes the Newton step on the others and backtracks (Armijo) along its projection.
 
     Args:
         H: ``(n, n)`` symmetric Hessian.
@@ -64,54 +65,45 @@ def box_qp(
     Returns:
         The solution, or None if ``H`` is not positive definite on the free set.
     """
-    n = g.shape[0]
-    x = np.clip(np.zeros(n) if x0 is None else x0, lower, upper)
-    value = 0.5 * x @ H @ x + g @ x
-    free = np.ones(n, dtype=bool)
-    L = None
+    x = np.clip(np.zeros(g.shape[0]) if x0 is None else x0, lower, upper)
+    Hx = H @ x
+    value = x @ (0.5 * Hx + g)
+    checked = None  # the free set whose sub-Hessian is known to be positive definite
     for _ in range(_BOXQP_MAX_ITERATIONS):
-        grad = g + H @ x
-        clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
-        new_free = ~clamped
-        if not new_free.any():
-            return BoxQPResult(x, new_free, None)
-        if L is None or not np.array_equal(new_free, free):
+        grad = g + Hx
+        free = ~(((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0)))
+        if not free.any():
+            break
+        H_free = H[free][:, free]
+        if checked is None or (checked != free).any():
             try:
-                L = np.linalg.cholesky(H[np.ix_(new_free, new_free)])
+                np.linalg.cholesky(H_free)
             except np.linalg.LinAlgError:
                 return None
-        free = new_free
-        if np.linalg.norm(grad[free]) < _BOXQP_MIN_GRADIENT:
+            checked = free
+        grad_free = grad[free]
+        if grad_free @ grad_free < _BOXQP_MIN_GRADIENT**2:
             break
-        # Newton step on the free set, with the clamped coordinates held.
-        grad_free = g[free] + H[np.ix_(free, ~free)] @ x[~free]
-        target = -np.linalg.solve(L.T, np.linalg.solve(L, grad_free))
-        step = np.zeros(n)
-        step[free] = target - x[free]
-        sdotg = step @ grad
-        if sdotg >= 0:
-            break  # no descent left
+        step = np.zeros_like(x)
+        step[free] = -np.linalg.solve(H_free, grad_free)  # Newton on the free coordinates
+        sdotg = step[free] @ grad_free
         alpha = 1.0
         while True:
             candidate = np.clip(x + alpha * step, lower, upper)
-            new_value = 0.5 * candidate @ H @ candidate + g @ candidate
-            if (new_value - value) / (alpha * sdotg) > _BOXQP_ARMIJO:
+            H_candidate = H @ candidate
+            new_value = candidate @ (0.5 * H_candidate + g)
+            if new_value - value <= _BOXQP_ARMIJO * alpha * sdotg:
                 break
             alpha *= _BOXQP_STEP_DECREASE
             if alpha < _BOXQP_MIN_STEP:
-                candidate, new_value = x, value
-                break
+                return BoxQPResult(x, free)
         improvement = value - new_value
-        x, value = candidate, new_value
+        x, Hx, value = candidate, H_candidate, new_value
         if improvement < _BOXQP_MIN_RELATIVE_IMPROVEMENT * abs(value):
             break
-    grad = g + H @ x
+    grad = g + Hx
     free = ~(((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0)))
-    try:
-        L = np.linalg.cholesky(H[np.ix_(free, free)]) if free.any() else None
-    except np.linalg.LinAlgError:
-        return None
-    return BoxQPResult(x, free, L)
+    return BoxQPResult(x, free)
 
 
 @dataclass(frozen=True)
