@@ -30,3 +30,22 @@ def test_cartpole_swings_up_and_balances(seed):
     result = run_closed_loop(agent, duration=6.0)
     assert result.success.success, result.success.reason
     assert result.final_cost < 0.1 * result.log.cost[0]
+
+
+def test_swimmer_reaches_successive_targets():
+    # The nose starts 0.34 m from the target; the transition moves the target on arrival.
+    # iLQG, one iteration per 0.01 s step: 3 targets in 4 s when this test was written.
+    agent = Agent("swimmer", seed=0)
+    result = run_closed_loop(agent, duration=4.0)
+    moved = np.any(np.diff(result.log.mocap_pos[:, 0, :2], axis=0) != 0, axis=1)
+    assert moved.sum() >= 2, result.success.reason
+
+
+@pytest.mark.parametrize("speed", [0.0, 1.0])
+def test_walker_stands_and_walks(speed):
+    # Standing (speed 0) and walking at 1 m/s, judged by the task's criterion over the last
+    # second: torso above 1 m, within 30 degrees of upright, speed within 0.3 m/s of the goal.
+    agent = Agent("walker", seed=0)
+    agent.set_task_parameters({"Speed Goal": speed})
+    result = run_closed_loop(agent, duration=2.5)
+    assert result.success.success, result.success.reason

@@ -9,7 +9,7 @@
   <default>
     <geom type="capsule" size="0.01" density="1000" fluidshape="ellipsoid" rgba="0.3 0.5 0.8 1"/>
     <joint damping="1e-4"/>
-    <motor gear="2e-2" ctrllimited="true" ctrlrange="-1 1"/>
+    <motor gear="5e-2" ctrllimited="true" ctrlrange="-1 1"/>
   </default>
 
   <worldbody>

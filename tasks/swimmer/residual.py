@@ -21,7 +21,7 @@ class Swimmer(Task):
     """A planar multi-link swimmer reaching for a mocap target."""
 
     name = "swimmer"
-    demo_duration = 10.0
+    demo_duration = 6.0
 
     def __init__(self, model: mujoco.MjModel, spec):
         super().__init__(model, spec)

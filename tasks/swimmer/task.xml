@@ -3,17 +3,17 @@
 
   <custom>
     <numeric name="agent_planner" data="2"/>
-    <numeric name="agent_horizon" data="1.0"/>
+    <numeric name="agent_horizon" data="0.7"/>
     <numeric name="agent_timestep" data="0.01"/>
-    <numeric name="ilqg_num_rollouts" data="8"/>
+    <numeric name="ilqg_num_rollouts" data="4"/>
     <!-- The target moves once the nose is this close (m). -->
-    <numeric name="residual_Target radius" data="0.04 0.01 0.2"/>
+    <numeric name="residual_Target radius" data="0.05 0.01 0.2"/>
   </custom>
 
   <sensor>
     <!-- Cost terms: user="norm weight weight_lo weight_hi [norm params]". -->
     <user name="Control" dim="5" user="0 0.1 0 1"/>
-    <user name="Distance" dim="2" user="2 10 0 100 0.04"/>
+    <user name="Distance" dim="2" user="2 10 0 100 0.02"/>
     <framepos name="trace0" objtype="site" objname="nose"/>
     <framepos name="nose" objtype="site" objname="nose"/>
     <framepos name="target" objtype="body" objname="target"/>

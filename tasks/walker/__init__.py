@@ -1,0 +1,1 @@
+"""Walker: a planar biped that stands up tall and walks at a commanded speed."""
