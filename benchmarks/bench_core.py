@@ -1,4 +1,4 @@
-"""Planning-core benchmark: a sampling iteration against a raw rollout, and demo real-time factors.
+"""Planner benchmark: iterations against raw MuJoCo calls, and demo real-time factors.
 
 Run from the repository root (after ``pip install -e .``)::
 
@@ -14,7 +14,12 @@ What it measures, in one run:
    per-iteration costs dominate, and a 64 x 100 batch on a larger model with contacts (a 3-D
    quadruped, nq 15, nu 8). Planner and raw calls alternate in one loop, so machine noise hits
    both alike; the figure is the ratio of medians. Target: at most 1.15.
-2. Closed-loop demos. ``recede demo`` on every registered task with its defaults: the real-time
+2. Derivative planners. iLQG iterations on the swimmer and on a humanoid-sized model (a free
+   torso and 21 hinges, nq 28, nv 27, nu 21, floor contacts): the time per iteration split into
+   derivatives, backward pass and rollouts, against a bare loop of ``mjd_transitionFD`` calls
+   over the same knots on the same number of threads. Targets: derivatives within 1.2x of the
+   bare calls; the backward pass under 10 % of the iteration.
+3. Closed-loop demos. ``recede demo`` on every registered task with its defaults: the real-time
    factor (sim time / wall time), the mean cost and whether the task's success criterion held.
 """
 
@@ -114,6 +119,164 @@ class BenchQuadruped(Task):
         return r
 
 
+# A humanoid-sized model: a free torso and 21 hinges (abdomen 3, legs 2 x 6, arms 2 x 3).
+HUMANOID_XML = """
+<mujoco model="bench humanoid">
+  <option timestep="0.005" integrator="implicitfast"/>
+  <default>
+    <joint type="hinge" damping="1" armature="0.02" limited="true" range="-60 60"/>
+    <geom type="capsule" size="0.05" density="1000" condim="3" friction="0.8 0.05 0.05"/>
+    <motor ctrllimited="true" ctrlrange="-1 1" gear="40"/>
+  </default>
+  <worldbody>
+    <geom name="floor" type="plane" size="20 20 0.1"/>
+    <body name="torso" pos="0 0 1.3">
+      <freejoint name="root"/>
+      <geom name="torso" fromto="0 -0.07 0 0 0.07 0" size="0.07"/>
+      <geom name="head" type="sphere" pos="0 0 0.19" size="0.09"/>
+      <site name="torso_site"/>
+      <body name="pelvis" pos="0 0 -0.3">
+        <joint name="abdomen_z" axis="0 0 1"/><joint name="abdomen_y" axis="0 1 0"/>
+        <joint name="abdomen_x" axis="1 0 0"/>
+        <geom name="pelvis" fromto="0 -0.07 0 0 0.07 0" size="0.09"/>
+        {legs}
+      </body>
+      {arms}
+    </body>
+  </worldbody>
+  <actuator>{motors}</actuator>
+  <custom>
+    <numeric name="agent_horizon" data="0.345"/>
+    <numeric name="agent_timestep" data="0.015"/>
+    <numeric name="ilqg_num_rollouts" data="8"/>
+  </custom>
+  <sensor>
+    <user name="Height" dim="1" user="6 10 0 100 0.1"/>
+    <user name="Upright" dim="1" user="0 3 0 10"/>
+    <user name="Velocity" dim="2" user="0 1 0 10"/>
+    <user name="Control" dim="21" user="3 0.1 0 1 0.3"/>
+    <framepos name="torso_pos" objtype="site" objname="torso_site"/>
+    <framezaxis name="torso_up" objtype="site" objname="torso_site"/>
+    <subtreelinvel name="com_vel" body="torso"/>
+  </sensor>
+</mujoco>
+"""
+
+
+def _humanoid_xml() -> str:
+    legs, arms, motors = [], [], []
+    for side, y in (("right", -0.1), ("left", 0.1)):
+        legs.append(
+            f'<body name="{side}_thigh" pos="0 {y} -0.04">'
+            f'<joint name="{side}_hip_x" axis="1 0 0"/><joint name="{side}_hip_z" axis="0 0 1"/>'
+            f'<joint name="{side}_hip_y" axis="0 1 0"/>'
+            f'<geom name="{side}_thigh" fromto="0 0 0 0 0 -0.34" size="0.06"/>'
+            f'<body name="{side}_shin" pos="0 0 -0.4"><joint name="{side}_knee" axis="0 -1 0" '
+            f'range="-160 0"/><geom name="{side}_shin" fromto="0 0 0 0 0 -0.3" size="0.05"/>'
+            f'<body name="{side}_foot" pos="0 0 -0.39"><joint name="{side}_ankle_y" axis="0 1 0"/>'
+            f'<joint name="{side}_ankle_x" axis="1 0 0"/>'
+            f'<geom name="{side}_foot" fromto="-0.07 0 0 0.14 0 0" size="0.027"/></body></body>'
+            f'</body>')
+        arms.append(
+            f'<body name="{side}_upper_arm" pos="0 {1.7 * y} 0.06">'
+            f'<joint name="{side}_shoulder_1" axis="1 0 0"/>'
+            f'<joint name="{side}_shoulder_2" axis="0 1 0"/>'
+            f'<geom name="{side}_upper_arm" fromto="0 0 0 0 0 -0.28" size="0.04"/>'
+            f'<body name="{side}_lower_arm" pos="0 0 -0.3"><joint name="{side}_elbow" '
+            f'axis="0 1 0"/><geom name="{side}_lower_arm" fromto="0 0 0 0 0 -0.25" size="0.031"/>'
+            f'</body></body>')
+    joints = ["abdomen_z", "abdomen_y", "abdomen_x"] + [
+        f"{side}_{j}" for side in ("right", "left")
+        for j in ("hip_x", "hip_z", "hip_y", "knee", "ankle_y", "ankle_x")] + [
+        f"{side}_{j}" for side in ("right", "left") for j in ("shoulder_1", "shoulder_2", "elbow")]
+    motors = "".join(f'<motor name="{j}" joint="{j}"/>' for j in joints)
+    return HUMANOID_XML.replace("{legs}", "".join(legs)).replace("{arms}", "".join(arms)).replace(
+        "{motors}", motors)
+
+
+class BenchHumanoid(Task):
+    """Stand tall and still: height, upright, centre-of-mass velocity and control."""
+
+    name = "bench_humanoid"
+
+    def __init__(self, model, spec):
+        super().__init__(model, spec)
+        self._pos, self._up = self.sensor("torso_pos"), self.sensor("torso_up")
+        self._vel = self.sensor("com_vel")
+
+    def residual(self, rollout, params):
+        B, T = rollout.shape
+        r = np.empty((B, T, 25))
+        r[..., 0] = rollout.sensor(self._pos)[..., 2] - 1.3
+        r[..., 1] = rollout.sensor(self._up)[..., 2] - 1.0
+        r[..., 2:4] = rollout.sensor(self._vel)[..., :2]
+        r[..., 4:] = rollout.ctrl
+        return r
+
+
+def bench_derivative_planner(agent: Agent, iterations: int, plant_steps: int) -> dict:
+    """Times iLQG iterations by phase, and bare mjd_transitionFD calls over the same knots."""
+    planner = agent.planner
+    for _ in range(3):
+        agent.planner_step()
+    phases: dict[str, list[float]] = {}
+    for _ in range(iterations):
+        stats = agent.planner_step()
+        for _ in range(plant_steps):
+            agent.step()
+        for k, v in dict(stats.phases, total=stats.total_seconds).items():
+            phases.setdefault(k, []).append(v)
+    med = {k: float(np.median(v)) for k, v in phases.items()}
+
+    # The bare calls: the published plan's knots, one mj_setState and mjd_transitionFD each,
+    # split over the derivative engine's threads as evenly.
+    engine = planner.derivatives
+    traj = agent.best_trajectory()
+    model = agent.planning_model
+    T, nx, nu, ns = len(traj.times), engine.nx, model.nu, model.nsensordata
+    spec = int(mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL
+               | mujoco.mjtState.mjSTATE_ACT)
+    states, actions = traj.states, np.vstack([traj.actions, traj.actions[-1:]])
+    datas = [mujoco.MjData(model) for _ in range(engine.nthread)]
+    mats = [(np.zeros((nx, nx)), np.zeros((nx, nu)), np.zeros((ns, nx)), np.zeros((ns, nu)))
+            for _ in range(engine.nthread)]
+
+    def bare(k: int, knots: np.ndarray) -> None:
+        d, (A, B, C, D) = datas[k], mats[k]
+        for t in knots:
+            mujoco.mj_setState(model, d, states[t], spec)
+            d.ctrl[:] = actions[t]
+            mujoco.mjd_transitionFD(model, d, engine.epsilon, engine.centered, A, B, C, D)
+
+    parts = np.array_split(np.arange(T), engine.nthread)
+    raw = []
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max(engine.nthread - 1, 1)) as pool:
+        for _ in range(max(iterations, 5)):
+            t0 = time.perf_counter()
+            futures = [pool.submit(bare, k, parts[k]) for k in range(1, len(parts))]
+            bare(0, parts[0])
+            for f in futures:
+                f.result()
+            raw.append(time.perf_counter() - t0)
+    raw_fd = float(np.median(raw))
+    rollouts = med.get("nominal", 0.0) + med.get("linesearch", 0.0)
+    return {
+        "knots": T, "nx": nx, "nu": nu, "threads": engine.nthread,
+        "iteration_ms": 1e3 * med["total"],
+        "derivatives_ms": 1e3 * med["derivatives"],
+        "transition_ms": 1e3 * med["derivatives.transition"],
+        "residual_ms": 1e3 * med["derivatives.residual"],
+        "cost_ms": 1e3 * med["derivatives.cost"],
+        "backward_ms": 1e3 * med["backward"],
+        "rollouts_ms": 1e3 * rollouts,
+        "raw_fd_ms": 1e3 * raw_fd,
+        "derivatives_vs_raw": med["derivatives"] / raw_fd,
+        "backward_share": med["backward"] / med["total"],
+    }
+
+
 def _machine() -> dict:
     cpu = platform.processor() or platform.machine()
     try:
@@ -199,7 +362,7 @@ def bench_demos() -> list[dict]:
             "wall_time": result.wall_time,
             "realtime_factor": result.realtime_factor,
             "mean_cost": result.mean_cost,
-            "success": None if result.success is None else result.success.success,
+            "success": None if result.success is None else bool(result.success.success),
             "reason": None if result.success is None else result.success.reason,
         })
         print(f"  demo {name}: {result.realtime_factor:.2f}x real time, success "
@@ -238,6 +401,25 @@ def _markdown(results: dict) -> str:
         "Medians over alternating calls; the overhead is the planner's own Python work per "
         "iteration (noise, splines, residual, norms, selection).",
         "",
+        "## iLQG iteration by phase, and derivatives vs bare `mjd_transitionFD` calls",
+        "",
+        "Targets: derivatives <= 1.2 x the bare calls; backward pass < 10 % of the iteration.",
+        "",
+        "| case | knots | nx / nu | threads | iteration (ms) | derivatives (ms): transition + "
+        "residual + cost | bare FD calls (ms) | derivatives / bare | backward (ms, share) | "
+        "rollouts (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in results["derivatives"].items():
+        lines.append(
+            f"| {name} | {r['knots']} | {r['nx']} / {r['nu']} | {r['threads']} | "
+            f"{r['iteration_ms']:.1f} | {r['derivatives_ms']:.1f}: {r['transition_ms']:.1f} + "
+            f"{r['residual_ms']:.1f} + {r['cost_ms']:.1f} | {r['raw_fd_ms']:.1f} | "
+            f"{r['derivatives_vs_raw']:.2f} | {r['backward_ms']:.1f} "
+            f"({100 * r['backward_share']:.0f} %) | {r['rollouts_ms']:.1f} |"
+        )
+    lines += [
+        "",
         "## Closed-loop demos (`recede demo TASK`, defaults, seed 0)",
         "",
         "| task | planner | sim time (s) | wall time (s) | real-time factor | mean cost | success |",
@@ -273,6 +455,20 @@ def main() -> int:
     for name, r in results["iteration"].items():
         print(f"  {name}: ratio {r['ratio']:.3f} ({r['plan_ms']:.3f} vs {r['raw_ms']:.3f} ms, "
               f"{r['threads']} threads, {r['execution']})", file=sys.stderr)
+    results["derivatives"] = {}
+    print("ilqg: swimmer", file=sys.stderr)
+    with Agent("swimmer") as a:
+        results["derivatives"]["swimmer"] = bench_derivative_planner(a, 10 if args.quick else 30, 1)
+    print("ilqg: humanoid-sized", file=sys.stderr)
+    spec, model = load_mjcf(xml=_humanoid_xml())
+    task = BenchHumanoid(model, parse_task_spec(spec, model, settings_by_prefix()))
+    with Agent(task, planner="ilqg") as a:
+        results["derivatives"]["humanoid-sized"] = bench_derivative_planner(
+            a, 5 if args.quick else 15, 3)
+    for name, r in results["derivatives"].items():
+        print(f"  {name}: iteration {r['iteration_ms']:.1f} ms, derivatives/bare "
+              f"{r['derivatives_vs_raw']:.2f}, backward {100 * r['backward_share']:.0f} %",
+              file=sys.stderr)
     print("demos", file=sys.stderr)
     results["demos"] = bench_demos()
 

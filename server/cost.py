@@ -140,14 +140,16 @@ def stage_cost_derivatives(
             continue
         d = norm_derivatives(term.norm, residual[..., term.slice], term.params)
         jx, ju = residual_x[..., term.slice, :], residual_u[..., term.slice, :]
+        # Batched matrix products (much faster than einsum for these shapes).
+        g = d.gradient[..., None, :]
+        jxT, juT = np.swapaxes(jx, -1, -2), np.swapaxes(ju, -1, -2)
         value += w * d.value
-        lx += w * np.einsum("...r,...rx->...x", d.gradient, jx)
-        lu += w * np.einsum("...r,...ru->...u", d.gradient, ju)
-        hjx = np.einsum("...rs,...sx->...rx", d.hessian, jx)
-        hju = np.einsum("...rs,...su->...ru", d.hessian, ju)
-        lxx += w * np.einsum("...rx,...ry->...xy", jx, hjx)
-        luu += w * np.einsum("...ru,...rv->...uv", ju, hju)
-        lxu += w * np.einsum("...rx,...ru->...xu", jx, hju)
+        lx += w * (g @ jx)[..., 0, :]
+        lu += w * (g @ ju)[..., 0, :]
+        hjx, hju = d.hessian @ jx, d.hessian @ ju
+        lxx += w * (jxT @ hjx)
+        luu += w * (juT @ hju)
+        lxu += w * (jxT @ hju)
     return CostDerivatives(value, lx, lu, lxx, luu, lxu)
 
 

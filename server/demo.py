@@ -89,7 +89,7 @@ class DemoResult:
                 name: {"mean": float(m), "final": float(f)}
                 for name, m, f in zip(self.term_names, self.mean_term_cost, self.final_term_cost)
             },
-            "success": None if self.success is None else self.success.success,
+            "success": None if self.success is None else bool(self.success.success),
             "success_reason": None if self.success is None else self.success.reason,
         }
 
