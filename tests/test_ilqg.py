@@ -55,14 +55,18 @@ def test_feedback_policy_action_formula():
 
 
 def test_ilqg_reaches_the_goal_from_rest():
-    # MJPC's acceptance case: iLQG brings the point mass to within about a centimetre of the
-    # goal in tens of iterations (here 40 iterations, each followed by one 0.01 s plant step).
-    agent = Agent(make_task(point_xml()), planner="ilqg", settings={"agent_horizon": 0.5})
+    # MJPC's acceptance case: from rest, within about a centimetre of the goal in tens of
+    # iterations. Here 50 iterations, one per 0.04 s of plant time (4 plant steps), 2 s in all;
+    # both planners settle within 2 mm over the last 10 (seen when this test was written).
+    agent = Agent(make_task(point_xml()), planner="ilqg")
     goal = agent.state.mocap_pos[0, :2]
-    for _ in range(150):
+    distances = []
+    for _ in range(50):
         agent.planner_step()
-        agent.step()
-    assert np.linalg.norm(agent.state.qpos - goal) < 0.01
+        for _ in range(4):
+            agent.step()
+        distances.append(np.linalg.norm(agent.state.qpos - goal))
+    assert max(distances[-10:]) < 0.01
 
 
 def test_ilqg_converges_at_a_fixed_state():
