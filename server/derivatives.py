@@ -181,7 +181,7 @@ class DerivativeEngine:
         Returns:
             ``r (T, nr)``, ``dr/dx (T, nr, nx)``, ``dr/du (T, nr, nu)``.
         """
-        m, T = self.model, traj.shape[1]
+        m = self.model
         nv, na, nu, nx = m.nv, m.na, m.nu, self.nx
         h = RESIDUAL_STEP
         ndir = nx + nu

@@ -138,6 +138,16 @@ class SplinePolicy:
         for a in (self.times, self.values):
             a.flags.writeable = False
 
+    @classmethod
+    def initial(
+        cls, action: np.ndarray | None, kind: Interpolation | int, lower: np.ndarray,
+        upper: np.ndarray,
+    ) -> SplinePolicy:
+        """The plan before any planning: ``action`` held forever, or zeros (clamped) if None."""
+        if action is None:
+            return cls([], np.zeros((0, len(lower))), kind, lower, upper)
+        return cls([0.0], np.asarray(action, dtype=float)[None], kind, lower, upper)
+
     def actions(self, times: np.ndarray) -> np.ndarray:
         """``(K, nu)`` actions at ``(K,)`` times (the same values as ``interpolation_matrix``)."""
         q = times if isinstance(times, np.ndarray) and times.ndim == 1 else np.atleast_1d(

@@ -17,6 +17,7 @@ for an iteration and the previous policy stays exactly as it was.
 from __future__ import annotations
 
 import abc
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
@@ -173,26 +174,62 @@ class Planner(abc.ABC):
 
     @abc.abstractmethod
     def reset(self, initial_action: np.ndarray | None = None) -> None:
-        """Forgets the plan; the next actions are ``initial_action`` (or zeros, clamped)."""
+        """Forgets the plan; the next actions are ``initial_action`` (or zeros, clamped).
+
+        Implementations end by calling :meth:`_restart` with their initial policy.
+        """
 
     @abc.abstractmethod
     def optimize(self, start: State, config: CostConfig) -> IterationStats:
         """Runs one planning iteration from ``start`` and publishes the improved policy."""
 
     @property
-    @abc.abstractmethod
     def policy(self) -> Policy:
         """The latest published policy."""
+        return self._policy
 
     @property
-    @abc.abstractmethod
     def previous_policy(self) -> Policy:
         """The policy published before the latest (for simulated planning delay)."""
+        return self._previous
 
-    @abc.abstractmethod
     def best_trajectory(self) -> Trajectory | None:
-        """The published plan's trajectory (None before the first iteration)."""
+        """The published plan's trajectory (None before the first successful iteration)."""
+        return self._best
 
     def close(self) -> None:
         """Releases threads and buffers."""
         self.problem.engine.close()
+
+    # -- bookkeeping shared by the planners -----------------------------------------------------
+
+    def _restart(self, policy: Policy) -> None:
+        """Starts over from ``policy``: no previous policy, no trajectory, no iterations."""
+        self._policy = self._previous = policy
+        self._best: Trajectory | None = None
+        self._iteration = 0
+
+    def _publish(self, policy: Policy, best: Trajectory) -> None:
+        """Publishes a new policy (one reference swap, so readers never see half of it)."""
+        self._previous = self._policy
+        self._best = best
+        self._policy = policy
+
+    def _stats(
+        self, t_begin: float, best: float, nominal: float, winner: int, failed: int,
+        rollouts: int, rollout_seconds: float, phases: Mapping[str, float],
+    ) -> IterationStats:
+        """Counts the iteration and reports it."""
+        self._iteration += 1
+        return IterationStats(
+            iteration=self._iteration,
+            best_return=best,
+            nominal_return=nominal,
+            improvement=max(nominal - best, 0.0) if np.isfinite(nominal) else 0.0,
+            winner=winner,
+            failed=failed,
+            rollouts=rollouts,
+            rollout_seconds=rollout_seconds,
+            total_seconds=time.perf_counter() - t_begin,
+            phases=dict(phases),
+        )

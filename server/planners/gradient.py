@@ -30,7 +30,6 @@ from recede.server.planners.base import (
     IterationStats,
     Planner,
     PlanningProblem,
-    Trajectory,
     trajectory_of,
 )
 from recede.server.settings import setting
@@ -82,24 +81,8 @@ class GradientPlanner(Planner):
 
     def reset(self, initial_action: np.ndarray | None = None) -> None:
         p = self.problem
-        times, values = ([], np.zeros((0, p.model.nu))) if initial_action is None else (
-            [0.0], np.asarray(initial_action, float)[None])
-        self._policy = SplinePolicy(times, values, self.settings.representation, p.ctrl_lower,
-                                    p.ctrl_upper)
-        self._previous = self._policy
-        self._best: Trajectory | None = None
-        self._iteration = 0
-
-    @property
-    def policy(self) -> SplinePolicy:
-        return self._policy
-
-    @property
-    def previous_policy(self) -> SplinePolicy:
-        return self._previous
-
-    def best_trajectory(self) -> Trajectory | None:
-        return self._best
+        self._restart(SplinePolicy.initial(initial_action, self.settings.representation,
+                                           p.ctrl_lower, p.ctrl_upper))
 
     def close(self) -> None:
         super().close()
@@ -130,9 +113,9 @@ class GradientPlanner(Planner):
                       failed)
         nominal_return = float(ev.returns[0])
         phases["nominal"] = _time.perf_counter() - t0
-        self._iteration += 1
         if not math.isfinite(nominal_return):
-            return self._stats(t_begin, nominal_return, nominal_return, 0, 1, 1, phases)
+            return self._stats(t_begin, nominal_return, nominal_return, 0, 1, 1,
+                               phases["nominal"], phases)
         traj = rollout.row(0)
 
         # 2. The exact gradient with respect to the nodes.
@@ -145,7 +128,8 @@ class GradientPlanner(Planner):
         half_range = 0.5 * (hi - lo)
         largest = np.abs(grad / half_range).max()
         if not (np.isfinite(grad).all() and largest > 0.0):
-            return self._stats(t_begin, nominal_return, nominal_return, 0, 0, 1, phases)
+            return self._stats(t_begin, nominal_return, nominal_return, 0, 0, 1,
+                               phases["nominal"], phases)
         direction = -grad / largest  # the largest node step at alpha = 1 is half its range
 
         # 3. Line search: every step size in one batch.
@@ -160,22 +144,7 @@ class GradientPlanner(Planner):
         if best > nominal_return or not math.isfinite(best):
             winner = len(self._steps) - 1  # the alpha = 0 candidate: the nominal itself
             best = float(ev.returns[winner])
-        self._previous = self._policy
-        self._policy = SplinePolicy(nodes, values[winner], s.representation, lo, hi)
-        self._best = trajectory_of(trial, winner, ev, p.task.spec.traces)
+        self._publish(SplinePolicy(nodes, values[winner], s.representation, lo, hi),
+                      trajectory_of(trial, winner, ev, p.task.spec.traces))
         return self._stats(t_begin, best, nominal_return, winner, int(ev.failed.sum()),
-                           1 + len(self._steps), phases)
-
-    def _stats(self, t_begin, best, nominal, winner, nfailed, rollouts, phases) -> IterationStats:
-        return IterationStats(
-            iteration=self._iteration,
-            best_return=best,
-            nominal_return=nominal,
-            improvement=max(nominal - best, 0.0) if math.isfinite(nominal) else 0.0,
-            winner=winner,
-            failed=nfailed,
-            rollouts=rollouts,
-            rollout_seconds=phases.get("nominal", 0.0) + phases.get("linesearch", 0.0),
-            total_seconds=_time.perf_counter() - t_begin,
-            phases=dict(phases),
-        )
+                           1 + len(self._steps), phases["nominal"] + phases["linesearch"], phases)

@@ -33,7 +33,6 @@ from recede.server.planners.base import (
     IterationStats,
     Planner,
     PlanningProblem,
-    Trajectory,
     trajectory_of,
 )
 from recede.server.riccati import Regularization, backward_pass
@@ -173,25 +172,10 @@ class ILQGPlanner(Planner):
 
     def reset(self, initial_action: np.ndarray | None = None) -> None:
         p = self.problem
-        times, values = ([], np.zeros((0, p.model.nu))) if initial_action is None else (
-            [0.0], np.asarray(initial_action, float)[None])
-        self._policy = SplinePolicy(times, values, Interpolation.ZERO, p.ctrl_lower, p.ctrl_upper)
-        self._previous = self._policy
-        self._best: Trajectory | None = None
-        self._iteration = 0
+        self._restart(SplinePolicy.initial(initial_action, Interpolation.ZERO, p.ctrl_lower,
+                                           p.ctrl_upper))
         self.regularization = _MU_START
         self._rate = 1.0
-
-    @property
-    def policy(self):
-        return self._policy
-
-    @property
-    def previous_policy(self):
-        return self._previous
-
-    def best_trajectory(self) -> Trajectory | None:
-        return self._best
 
     def close(self) -> None:
         super().close()
@@ -234,7 +218,7 @@ class ILQGPlanner(Planner):
         rollouts = nominal.shape[0]
         if not math.isfinite(nominal_return):
             return self._stats(t_begin, nominal_return, nominal_return, 0, int(ev.failed.sum()),
-                               rollouts, phases)
+                               rollouts, phases["nominal"], phases)
         traj = nominal.row(best)
         u_nom = traj.ctrl[0, :-1]
 
@@ -256,7 +240,8 @@ class ILQGPlanner(Planner):
             self._scale_regularization(_MU_FACTOR)
         phases["backward"] = _time.perf_counter() - t0
         if bp is None:  # no usable local model (indefinite, or non-finite derivatives)
-            return self._stats(t_begin, nominal_return, nominal_return, 0, 0, rollouts, phases)
+            return self._stats(t_begin, nominal_return, nominal_return, 0, 0, rollouts,
+                               phases["nominal"], phases)
 
         # 4. Line search over step sizes, closed loop around the nominal, in one batch.
         t0 = _time.perf_counter()
@@ -291,31 +276,16 @@ class ILQGPlanner(Planner):
 
         # 5. Publish the winner with the new gains.
         win = source.row(index)
-        self._previous = self._policy
-        self._policy = FeedbackPolicy(
-            tangent, win.time[0], win.qpos[0], win.qvel[0], win.act[0], win.ctrl[0, :-1], bp.K,
-            s.representation, lo, hi)
-        self._best = trajectory_of(source, index, source_ev, p.task.spec.traces)
+        self._publish(
+            FeedbackPolicy(tangent, win.time[0], win.qpos[0], win.qvel[0], win.act[0],
+                           win.ctrl[0, :-1], bp.K, s.representation, lo, hi),
+            trajectory_of(source, index, source_ev, p.task.spec.traces))
         phases["derivatives.transition"] = d.transition_seconds
         phases["derivatives.residual"] = d.residual_seconds
         phases["derivatives.cost"] = d.cost_seconds
         return self._stats(t_begin, best_return, nominal_return, index,
-                           int(ev_trial.failed.sum()), rollouts, phases)
-
-    def _stats(self, t_begin, best, nominal, winner, nfailed, rollouts, phases) -> IterationStats:
-        self._iteration += 1
-        return IterationStats(
-            iteration=self._iteration,
-            best_return=best,
-            nominal_return=nominal,
-            improvement=max(nominal - best, 0.0) if math.isfinite(nominal) else 0.0,
-            winner=winner,
-            failed=nfailed,
-            rollouts=rollouts,
-            rollout_seconds=phases.get("nominal", 0.0) + phases.get("linesearch", 0.0),
-            total_seconds=_time.perf_counter() - t_begin,
-            phases=dict(phases),
-        )
+                           int(ev_trial.failed.sum()), rollouts,
+                           phases["nominal"] + phases["linesearch"], phases)
 
 
 __all__ = ["FeedbackPolicy", "ILQGPlanner", "ILQGSettings"]

@@ -21,7 +21,6 @@ from recede.server.planners.base import (
     IterationStats,
     Planner,
     PlanningProblem,
-    Trajectory,
     trajectory_of,
 )
 from recede.server.settings import setting
@@ -62,8 +61,6 @@ class SamplingPlanner(Planner):
 
     def __init__(self, problem: PlanningProblem, settings: SamplingSettings, rng: np.random.Generator):
         super().__init__(problem, settings, rng)
-        self._iteration = 0
-        self._best: Trajectory | None = None
         # Knots and nodes keep their offsets from the start time, so the matrix from node values
         # to knot actions is the same every iteration: built once.
         kind = Interpolation(settings.representation)
@@ -74,30 +71,10 @@ class SamplingPlanner(Planner):
             0.5 * (problem.ctrl_upper - problem.ctrl_lower))
         self.reset()
 
-    def _empty_policy(self, initial_action: np.ndarray | None, time: float = 0.0) -> SplinePolicy:
-        p = self.problem
-        if initial_action is None:
-            return SplinePolicy([], np.zeros((0, p.model.nu)), self.settings.representation,
-                                p.ctrl_lower, p.ctrl_upper)
-        return SplinePolicy([time], np.asarray(initial_action, float)[None],
-                            self.settings.representation, p.ctrl_lower, p.ctrl_upper)
-
     def reset(self, initial_action: np.ndarray | None = None) -> None:
-        self._policy = self._empty_policy(initial_action)
-        self._previous = self._policy
-        self._iteration = 0
-        self._best = None
-
-    @property
-    def policy(self) -> SplinePolicy:
-        return self._policy
-
-    @property
-    def previous_policy(self) -> SplinePolicy:
-        return self._previous
-
-    def best_trajectory(self) -> Trajectory | None:
-        return self._best
+        p = self.problem
+        self._restart(SplinePolicy.initial(initial_action, self.settings.representation,
+                                           p.ctrl_lower, p.ctrl_upper))
 
     def sample_candidates(self, nominal: np.ndarray) -> np.ndarray:
         """Draws the candidates around a nominal plan.
@@ -155,21 +132,9 @@ class SamplingPlanner(Planner):
         nfailed = int(ev.failed.sum())
 
         if np.isfinite(ev.returns[winner]):
-            self._previous = self._policy
-            self._policy = SplinePolicy(nodes, values[winner], kind, lo, hi)
-            self._best = trajectory_of(rollout, winner, ev, p.task.spec.traces)
+            self._publish(SplinePolicy(nodes, values[winner], kind, lo, hi),
+                          trajectory_of(rollout, winner, ev, p.task.spec.traces))
         # else: every candidate failed; keep the current plan.
-        self._iteration += 1
         best, nominal_return = float(ev.returns[winner]), float(ev.returns[0])
-        return IterationStats(
-            iteration=self._iteration,
-            best_return=best,
-            nominal_return=nominal_return,
-            improvement=max(nominal_return - best, 0.0) if np.isfinite(nominal_return) else 0.0,
-            winner=winner,
-            failed=nfailed,
-            rollouts=N,
-            rollout_seconds=rollout_seconds,
-            total_seconds=_time.perf_counter() - t_begin,
-            phases={"rollout": rollout_seconds},
-        )
+        return self._stats(t_begin, best, nominal_return, winner, nfailed, N, rollout_seconds,
+                           {"rollout": rollout_seconds})
