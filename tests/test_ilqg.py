@@ -93,3 +93,23 @@ def test_ilqg_needs_a_differentiable_integrator():
 def test_ilqg_particle_demo_succeeds():
     result = run_closed_loop(Agent("particle", planner="ilqg"), duration=3.0)
     assert result.success.success, result.success.reason
+
+
+def test_nominal_action_ignores_the_state_and_feedback_does_not():
+    # MJPC's swimmer acceptance case: the averaged nominal action is the same before and after
+    # a state change, and differs from the feedback action.
+    agent = Agent("swimmer")
+    agent.planner_step()
+    before = agent.get_action(time=0.01, averaging_duration=0.2, nominal_action=True)
+    agent.set_state(qpos=0.1 * np.ones(agent.model.nq))
+    after = agent.get_action(time=0.01, averaging_duration=0.2, nominal_action=True)
+    np.testing.assert_array_equal(before, after)
+    feedback = agent.get_action(time=0.01, averaging_duration=0.2)
+    assert not np.allclose(feedback, after)
+    # One step with the previous policy acts on the state too (a feedback policy).
+    agent.planner_step()
+    state = agent.state
+    assert agent.planner.previous_policy.uses_state
+    np.testing.assert_array_equal(
+        agent.get_action(use_previous_policy=True),
+        agent.planner.previous_policy.action(state.time, state))
