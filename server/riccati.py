@@ -65,38 +65,39 @@ def box_qp(
     Returns:
         The solution, or None if ``H`` is not positive definite on the free set.
     """
-    x = np.clip(np.zeros(g.shape[0]) if x0 is None else x0, lower, upper)
+    n = g.shape[0]
+    x = np.zeros(n) if x0 is None else np.minimum(np.maximum(x0, lower), upper)
     Hx = H @ x
     value = x @ (0.5 * Hx + g)
     checked = None  # the free set whose sub-Hessian is known to be positive definite
     for _ in range(_BOXQP_MAX_ITERATIONS):
         grad = g + Hx
-        free = ~(((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0)))
-        if not free.any():
+        clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
+        if clamped.all():
             break
-        H_free = H[free][:, free]
-        if checked is None or (checked != free).any():
+        idx = np.flatnonzero(~clamped)
+        H_free, grad_free = H[idx[:, None], idx], grad[idx]
+        if grad_free @ grad_free < _BOXQP_MIN_GRADIENT**2:
+            break
+        if checked is None or not np.array_equal(checked, idx):
             try:
                 np.linalg.cholesky(H_free)
             except np.linalg.LinAlgError:
                 return None
-            checked = free
-        grad_free = grad[free]
-        if grad_free @ grad_free < _BOXQP_MIN_GRADIENT**2:
-            break
-        step = np.zeros_like(x)
-        step[free] = -np.linalg.solve(H_free, grad_free)  # Newton on the free coordinates
-        sdotg = step[free] @ grad_free
+            checked = idx
+        step = np.zeros(n)
+        step[idx] = -np.linalg.solve(H_free, grad_free)  # Newton on the free coordinates
+        sdotg = step[idx] @ grad_free
         alpha = 1.0
         while True:
-            candidate = np.clip(x + alpha * step, lower, upper)
+            candidate = np.minimum(np.maximum(x + alpha * step, lower), upper)
             H_candidate = H @ candidate
             new_value = candidate @ (0.5 * H_candidate + g)
             if new_value - value <= _BOXQP_ARMIJO * alpha * sdotg:
                 break
             alpha *= _BOXQP_STEP_DECREASE
             if alpha < _BOXQP_MIN_STEP:
-                return BoxQPResult(x, free)
+                return BoxQPResult(x, ~clamped)
         improvement = value - new_value
         x, Hx, value = candidate, H_candidate, new_value
         if improvement < _BOXQP_MIN_RELATIVE_IMPROVEMENT * abs(value):
@@ -197,7 +198,8 @@ def backward_pass(
             kt = None
         du_lo, du_hi = lower - actions[t], upper - actions[t]
         if limits and (kt is None or np.any(kt < du_lo) or np.any(kt > du_hi)):
-            qp = box_qp(Quu_r, Qu, du_lo, du_hi, k[t + 1] if t < T - 2 else None)
+            # Warm start: the clamped unconstrained step, whose active set is usually right.
+            qp = box_qp(Quu_r, Qu, du_lo, du_hi, kt if kt is not None else None)
             if qp is None:
                 return None
             kt, Kt = qp.x, np.zeros((nu, nx))
