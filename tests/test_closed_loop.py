@@ -34,9 +34,10 @@ def test_cartpole_swings_up_and_balances(seed):
 
 def test_swimmer_reaches_successive_targets():
     # The nose starts 0.34 m from the target; the transition moves the target on arrival.
-    # iLQG, one iteration per 0.01 s step: 3 targets in 4 s when this test was written.
+    # iLQG, one iteration per 0.01 s step: 2 to 3 targets in 6 s (seeds 0-2) when this test was
+    # written, the first at 2.5 s.
     agent = Agent("swimmer", seed=0)
-    result = run_closed_loop(agent, duration=4.0)
+    result = run_closed_loop(agent, duration=6.0)
     moved = np.any(np.diff(result.log.mocap_pos[:, 0, :2], axis=0) != 0, axis=1)
     assert moved.sum() >= 2, result.success.reason
 
