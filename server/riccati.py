@@ -48,7 +48,8 @@ class BoxQPResult:
 
 
 def box_qp(
-    H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray, x0: np.ndarray | None = None
+    H: np.ndarray, g: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+    x0: np.ndarray | None = None, positive_definite: bool = False,
 ) -> BoxQPResult | None:
     """Projected-Newton box QP.
 
@@ -61,6 +62,8 @@ def box_qp(
         lower: ``(n,)`` lower bounds.
         upper: ``(n,)`` upper bounds (``lower <= upper``).
         x0: warm start (clamped into the box); zeros if None.
+        positive_definite: ``H`` is known to be positive definite, so every free block is too
+            (principal submatrices) and the checks are skipped.
 
     Returns:
         The solution, or None if ``H`` is not positive definite on the free set.
@@ -70,6 +73,7 @@ def box_qp(
     Hx = H @ x
     value = x @ (0.5 * Hx + g)
     checked = None  # the free set whose sub-Hessian is known to be positive definite
+
     for _ in range(_BOXQP_MAX_ITERATIONS):
         grad = g + Hx
         clamped = ((x <= lower) & (grad > 0)) | ((x >= upper) & (grad < 0))
@@ -79,7 +83,7 @@ def box_qp(
         H_free, grad_free = H[idx[:, None], idx], grad[idx]
         if grad_free @ grad_free < _BOXQP_MIN_GRADIENT**2:
             break
-        if checked is None or not np.array_equal(checked, idx):
+        if not positive_definite and (checked is None or not np.array_equal(checked, idx)):
             try:
                 np.linalg.cholesky(H_free)
             except np.linalg.LinAlgError:
@@ -199,7 +203,7 @@ def backward_pass(
         du_lo, du_hi = lower - actions[t], upper - actions[t]
         if limits and (kt is None or np.any(kt < du_lo) or np.any(kt > du_hi)):
             # Warm start: the clamped unconstrained step, whose active set is usually right.
-            qp = box_qp(Quu_r, Qu, du_lo, du_hi, kt if kt is not None else None)
+            qp = box_qp(Quu_r, Qu, du_lo, du_hi, kt, positive_definite=kt is not None)
             if qp is None:
                 return None
             kt, Kt = qp.x, np.zeros((nu, nx))
