@@ -228,15 +228,21 @@ def bench_derivative_planner(agent: Agent, iterations: int, plant_steps: int) ->
             phases.setdefault(k, []).append(v)
     med = {k: float(np.median(v)) for k, v in phases.items()}
 
-    # The bare calls: the published plan's knots, one mj_setState and mjd_transitionFD each,
-    # split over the derivative engine's threads as evenly.
+    # The bare calls: the published plan's knots, one mj_setState and mjd_transitionFD each
+    # (warmstart cleared, as the engine does), split over the derivative engine's threads as
+    # evenly; alternated with the engine's full derivative computation on the same trajectory.
     engine = planner.derivatives
-    traj = agent.best_trajectory()
+    best = agent.best_trajectory()
     model = agent.planning_model
-    T, nx, nu, ns = len(traj.times), engine.nx, model.nu, model.nsensordata
-    spec = int(mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL
-               | mujoco.mjtState.mjSTATE_ACT)
-    states, actions = traj.states, np.vstack([traj.actions, traj.actions[-1:]])
+    actions = np.vstack([best.actions, best.actions[-1:]])
+    rollout, _ = planner.problem.engine.rollout(agent.state, actions[None])
+    traj = rollout.row(0)
+    T, nx, nu, ns = traj.shape[1], engine.nx, model.nu, model.nsensordata
+    spec = int(mujoco.mjtState.mjSTATE_TIME | mujoco.mjtState.mjSTATE_QPOS
+               | mujoco.mjtState.mjSTATE_QVEL | mujoco.mjtState.mjSTATE_ACT
+               | mujoco.mjtState.mjSTATE_CTRL)
+    states = np.concatenate([traj.time[0, :, None], traj.qpos[0], traj.qvel[0], traj.act[0],
+                             traj.ctrl[0]], axis=1)
     datas = [mujoco.MjData(model) for _ in range(engine.nthread)]
     mats = [(np.zeros((nx, nx)), np.zeros((nx, nu)), np.zeros((ns, nx)), np.zeros((ns, nu)))
             for _ in range(engine.nthread)]
@@ -245,25 +251,30 @@ def bench_derivative_planner(agent: Agent, iterations: int, plant_steps: int) ->
         d, (A, B, C, D) = datas[k], mats[k]
         for t in knots:
             mujoco.mj_setState(model, d, states[t], spec)
-            d.ctrl[:] = actions[t]
+            d.qacc_warmstart[:] = 0.0
             mujoco.mjd_transitionFD(model, d, engine.epsilon, engine.centered, A, B, C, D)
 
     parts = np.array_split(np.arange(T), engine.nthread)
-    raw = []
+    raw, ours = [], []
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(max(engine.nthread - 1, 1)) as pool:
-        for _ in range(max(iterations, 5)):
+        for _ in range(max(iterations, 10)):
             t0 = time.perf_counter()
             futures = [pool.submit(bare, k, parts[k]) for k in range(1, len(parts))]
             bare(0, parts[0])
             for f in futures:
                 f.result()
-            raw.append(time.perf_counter() - t0)
-    raw_fd = float(np.median(raw))
+            t1 = time.perf_counter()
+            engine.compute(traj, agent.config)
+            t2 = time.perf_counter()
+            raw.append(t1 - t0)
+            ours.append(t2 - t1)
+    raw_fd, derivatives = float(np.median(raw)), float(np.median(ours))
     rollouts = med.get("nominal", 0.0) + med.get("linesearch", 0.0)
     return {
         "knots": T, "nx": nx, "nu": nu, "threads": engine.nthread,
+        "derivatives_alternated_ms": 1e3 * derivatives,
         "iteration_ms": 1e3 * med["total"],
         "derivatives_ms": 1e3 * med["derivatives"],
         "transition_ms": 1e3 * med["derivatives.transition"],
@@ -272,7 +283,7 @@ def bench_derivative_planner(agent: Agent, iterations: int, plant_steps: int) ->
         "backward_ms": 1e3 * med["backward"],
         "rollouts_ms": 1e3 * rollouts,
         "raw_fd_ms": 1e3 * raw_fd,
-        "derivatives_vs_raw": med["derivatives"] / raw_fd,
+        "derivatives_vs_raw": derivatives / raw_fd,
         "backward_share": med["backward"] / med["total"],
     }
 
@@ -405,16 +416,17 @@ def _markdown(results: dict) -> str:
         "",
         "Targets: derivatives <= 1.2 x the bare calls; backward pass < 10 % of the iteration.",
         "",
-        "| case | knots | nx / nu | threads | iteration (ms) | derivatives (ms): transition + "
-        "residual + cost | bare FD calls (ms) | derivatives / bare | backward (ms, share) | "
-        "rollouts (ms) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| case | knots | nx / nu | threads | iteration (ms) | derivatives in the iteration (ms): "
+        "transition + residual + cost | derivatives alternated with bare calls (ms) | bare FD "
+        "calls (ms) | derivatives / bare | backward (ms, share) | rollouts (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results["derivatives"].items():
         lines.append(
             f"| {name} | {r['knots']} | {r['nx']} / {r['nu']} | {r['threads']} | "
             f"{r['iteration_ms']:.1f} | {r['derivatives_ms']:.1f}: {r['transition_ms']:.1f} + "
-            f"{r['residual_ms']:.1f} + {r['cost_ms']:.1f} | {r['raw_fd_ms']:.1f} | "
+            f"{r['residual_ms']:.1f} + {r['cost_ms']:.1f} | {r['derivatives_alternated_ms']:.1f} | "
+            f"{r['raw_fd_ms']:.1f} | "
             f"{r['derivatives_vs_raw']:.2f} | {r['backward_ms']:.1f} "
             f"({100 * r['backward_share']:.0f} %) | {r['rollouts_ms']:.1f} |"
         )

@@ -146,7 +146,10 @@ def stage_cost_derivatives(
         value += w * d.value
         lx += w * (g @ jx)[..., 0, :]
         lu += w * (g @ ju)[..., 0, :]
-        hjx, hju = d.hessian @ jx, d.hessian @ ju
+        if d.diagonal is not None:  # diagonal Hessian: scale rows instead of a dense product
+            hjx, hju = d.diagonal[..., None] * jx, d.diagonal[..., None] * ju
+        else:
+            hjx, hju = d.hessian @ jx, d.hessian @ ju
         lxx += w * (jxT @ hjx)
         luu += w * (juT @ hju)
         lxu += w * (jxT @ hju)

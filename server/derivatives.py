@@ -8,9 +8,10 @@ Shared by the derivative-based planners (gradient descent, iLQG). Along a nomina
   ``C_t = ds/dx`` and ``D_t = ds/du``; the knots are spread over threads (the call releases the
   GIL), and with ``skip = k`` only every ``(k + 1)``-th knot (and the last two) is evaluated and
   the rest are interpolated linearly;
-* residual Jacobians ``dr/dx`` and ``dr/du`` by central differences of the vectorised Python
-  residual, all perturbations in one batch: each perturbed knot gets its perturbed state or action
-  and the sensor values linearised by ``C``/``D``, so no physics runs again;
+* residual Jacobians ``dr/dx`` and ``dr/du`` by differences of the vectorised Python residual
+  (central when the dynamics use central differences, else forward), all perturbations in one
+  batch: each perturbed knot gets its perturbed state or action and the sensor values linearised
+  by ``C``/``D``, so no physics runs again;
 * cost derivatives of the total return ``J = (1/T) sum_t rho(l_t)`` per knot, with the
   specification's gradients and Gauss-Newton Hessians, risk included (:mod:`recede.server.cost`),
   already divided by ``T``.
@@ -35,8 +36,8 @@ from recede.server.rollout import available_cpus
 from recede.server.tangent import DofPerturbation
 from recede.server.task import Rollout, Task
 
-# Step of the residual's central differences: the residual is pure numpy without physics, so
-# the error is round-off (~1e-16 / 1e-6) plus O(step^2) curvature.
+# Step of the residual's differences: the residual is pure numpy without physics, so the error
+# is round-off (~1e-16 / 1e-6) plus the curvature term, O(step) forward and O(step^2) central.
 RESIDUAL_STEP = 1e-6
 _S = mujoco.mjtState
 # What a knot sets before differencing (in mjtState bit order, as mj_setState lays it out).
@@ -185,13 +186,14 @@ class DerivativeEngine:
         nv, na, nu, nx = m.nv, m.na, m.nu, self.nx
         h = RESIDUAL_STEP
         ndir = nx + nu
-        nb = 1 + 2 * ndir  # nominal, then +h for every direction, then -h for every direction
+        signs = (1.0, -1.0) if self.centered else (1.0,)
+        nb = 1 + len(signs) * ndir  # nominal, then +h for every direction (then -h)
         qpos = np.repeat(traj.qpos, nb, axis=0)
         qvel = np.repeat(traj.qvel, nb, axis=0)
         act = np.repeat(traj.act, nb, axis=0)
         ctrl = np.repeat(traj.ctrl, nb, axis=0)
         sens = np.repeat(traj.sensordata, nb, axis=0)
-        for sign, base in ((1.0, 1), (-1.0, 1 + ndir)):
+        for sign, base in zip(signs, (1, 1 + ndir)):
             q, v, a, u = (slice(base, base + nv), slice(base + nv, base + 2 * nv),
                           slice(base + 2 * nv, base + nx), slice(base + nx, base + ndir))
             qpos[q] = self._perturb.apply(traj.qpos[0], sign * h)
@@ -209,7 +211,10 @@ class DerivativeEngine:
             userdata=traj.userdata[0, 0], sensor_slices=traj._sensor_slices,
         )
         r = self.task.residuals(batch, params)  # (nb, T, nr)
-        jac = (r[1:1 + ndir] - r[1 + ndir:]) / (2 * h)  # (ndir, T, nr)
+        if self.centered:
+            jac = (r[1:1 + ndir] - r[1 + ndir:]) / (2 * h)  # (ndir, T, nr)
+        else:
+            jac = (r[1:] - r[0]) / h
         jac = np.moveaxis(jac, 0, 2)  # (T, nr, ndir)
         return r[0], jac[..., :nx], jac[..., nx:]
 

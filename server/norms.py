@@ -73,11 +73,14 @@ class NormDerivatives:
         value: ``(...)`` norm values.
         gradient: ``(..., n)`` dn/dr.
         hessian: ``(..., n, n)`` d2n/dr2.
+        diagonal: ``(..., n)`` the Hessian's diagonal when the Hessian is diagonal (norms that
+            sum a function of each entry), else None; lets callers skip dense products.
     """
 
     value: np.ndarray
     gradient: np.ndarray
     hessian: np.ndarray
+    diagonal: np.ndarray | None = None
 
 
 def norm_value(norm: NormType | int, r: np.ndarray, params: tuple[float, ...] = ()) -> np.ndarray:
@@ -148,7 +151,8 @@ def norm_derivatives(
         gradient = np.ones_like(r)
         return NormDerivatives(value, gradient, np.zeros(r.shape + (n,)))
     if norm is NormType.QUADRATIC:
-        return NormDerivatives(value, r.copy(), np.broadcast_to(eye, r.shape + (n,)).copy())
+        return NormDerivatives(value, r.copy(), np.broadcast_to(eye, r.shape + (n,)).copy(),
+                               np.ones_like(r))
     if norm is NormType.L22:
         q = params[1]
         c = np.einsum("...i,...i->...", r, r)
@@ -204,4 +208,4 @@ def norm_derivatives(
         gradient = sigma
         diagonal = sigma * (1.0 - sigma) / p
     hessian = diagonal[..., :, None] * eye
-    return NormDerivatives(value, gradient, hessian)
+    return NormDerivatives(value, gradient, hessian, diagonal)

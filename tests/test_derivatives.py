@@ -247,3 +247,19 @@ def test_batched_position_difference_matches_mj_differentiatePos(arm):
         expected = np.empty(model.nv)
         mujoco.mj_differentiatePos(model, expected, 1.0, start.qpos, qpos[i])
         np.testing.assert_allclose(got[i], expected, atol=1e-12)
+
+
+def test_forward_residual_differences_agree_with_central(arm):
+    # Forward differences err by O(step) = O(1e-6) of the residual's curvature; central by
+    # O(step^2). On the arm they agree to 1e-5 absolute.
+    task, start = arm
+    config = CostConfig.defaults(task.spec)
+    rollout, _ = RolloutEngine(task.model, nthread=0).rollout(start, np.full((1, 6, 3), 0.2))
+    traj = rollout.row(0)
+    central = DerivativeEngine(task, task.model, centered=True)
+    forward = DerivativeEngine(task, task.model, centered=False)
+    _, _, C, D = central.transition_jacobians(traj)
+    _, rx_c, ru_c = central.residual_jacobians(traj, C, D, config.params)
+    _, rx_f, ru_f = forward.residual_jacobians(traj, C, D, config.params)
+    np.testing.assert_allclose(rx_f, rx_c, atol=1e-5)
+    np.testing.assert_allclose(ru_f, ru_c, atol=1e-5)
