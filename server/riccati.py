@@ -163,45 +163,52 @@ def backward_pass(
     """
     T = cost.x.shape[0]
     nx, nu = B.shape[1], B.shape[2]
+    # Stack state and action, z = (x, u), so each step needs two products with V:
+    # Q_z = c_z + F^T V_x and Q_zz = c_zz + F^T V_xx F, with F = [A B].
+    F = np.concatenate([A, B], axis=2)  # (T-1, nx, nz)
+    cz = np.concatenate([cost.x[:-1], cost.u[:-1]], axis=1)
+    czz = np.block([[cost.xx[:-1], cost.xu[:-1]],
+                    [np.swapaxes(cost.xu[:-1], 1, 2), cost.uu[:-1]]])
+    # The terminal knot acts with u_{T-2}: its action terms join step T-2.
+    At, Bt, cxu_T = A[-1], B[-1], cost.xu[-1]
+    cz[-1, nx:] += cost.u[-1]
+    czz[-1, nx:, nx:] += cost.uu[-1] + Bt.T @ cxu_T + cxu_T.T @ Bt
+    czz[-1, :nx, nx:] += At.T @ cxu_T
+    czz[-1, nx:, :nx] += (At.T @ cxu_T).T
+    # Regularisation added to Q_zz's action columns (its state block is never regularised).
+    if regularization is Regularization.CONTROL:
+        reg = np.zeros((nx + nu, nx + nu))
+        reg[nx:, nx:] = mu * np.eye(nu)
+        reg = np.broadcast_to(reg, czz.shape)
+    elif regularization in (Regularization.STATE_CONTROL, Regularization.VALUE):
+        # mu B^T B and mu A^T B: from F^T (mu I) F, i.e. V_xx + mu I inside Q_xu and Q_uu.
+        reg = mu * (np.swapaxes(F, 1, 2) @ F)
+        reg[:, :nx, :nx] = 0.0
+    else:
+        reg = np.zeros_like(czz)
     k = np.zeros((T - 1, nu))
     K = np.zeros((T - 1, nu, nx))
     expected = np.zeros(2)
     Vx, Vxx = cost.x[-1].copy(), cost.xx[-1].copy()
-    eye_u, eye_x = np.eye(nu), np.eye(nx)
     for t in range(T - 2, -1, -1):
-        At, Bt = A[t], B[t]
-        Qx = cost.x[t] + At.T @ Vx
-        Qu = cost.u[t] + Bt.T @ Vx
-        Qxx = cost.xx[t] + At.T @ Vxx @ At
-        VB = Vxx @ Bt
-        Qxu = cost.xu[t] + At.T @ VB
-        Quu = cost.uu[t] + Bt.T @ VB
-        if t == T - 2:  # the terminal knot acts with u_{T-2} too
-            cxu_T = cost.xu[-1]
-            Qu = Qu + cost.u[-1]
-            Quu = Quu + cost.uu[-1] + Bt.T @ cxu_T + cxu_T.T @ Bt
-            Qxu = Qxu + At.T @ cxu_T
-        if regularization is Regularization.CONTROL:
-            Qxu_r, Quu_r = Qxu, Quu + mu * eye_u
-        elif regularization is Regularization.STATE_CONTROL:
-            Qxu_r, Quu_r = Qxu + mu * At.T @ Bt, Quu + mu * Bt.T @ Bt
-        elif regularization is Regularization.VALUE:
-            VBr = (Vxx + mu * eye_x) @ Bt
-            Qxu_r = Qxu + (At.T @ VBr - At.T @ VB)
-            Quu_r = Quu + (Bt.T @ VBr - Bt.T @ VB)
-        else:
-            Qxu_r, Quu_r = Qxu, Quu
+        Ft = F[t]
+        Qz = cz[t] + Ft.T @ Vx
+        Qzz = czz[t] + Ft.T @ (Vxx @ Ft)
+        Qzz_r = Qzz + reg[t]
+        Qx, Qu = Qz[:nx], Qz[nx:]
+        Qxx, Qxu, Quu = Qzz[:nx, :nx], Qzz[:nx, nx:], Qzz[nx:, nx:]
+        Qxu_r, Quu_r = Qzz_r[:nx, nx:], Qzz_r[nx:, nx:]
         Quu_r = 0.5 * (Quu_r + Quu_r.T)
         try:
             np.linalg.cholesky(Quu_r)  # positive definite, or this pass fails
-            sol = -np.linalg.solve(Quu_r, np.column_stack([Qu, Qxu_r.T]))
+            sol = -np.linalg.solve(Quu_r, np.concatenate([Qu[:, None], Qxu_r.T], axis=1))
             kt, Kt = sol[:, 0], sol[:, 1:]
         except np.linalg.LinAlgError:
             if not limits:
                 return None
             kt = None
         du_lo, du_hi = lower - actions[t], upper - actions[t]
-        if limits and (kt is None or np.any(kt < du_lo) or np.any(kt > du_hi)):
+        if limits and (kt is None or (kt < du_lo).any() or (kt > du_hi).any()):
             # Warm start: the clamped unconstrained step, whose active set is usually right.
             qp = box_qp(Quu_r, Qu, du_lo, du_hi, kt, positive_definite=kt is not None)
             if qp is None:
@@ -213,8 +220,10 @@ def backward_pass(
         if not (np.isfinite(kt).all() and np.isfinite(Kt).all()):
             return None
         k[t], K[t] = kt, Kt
-        expected += (kt @ Qu, 0.5 * kt @ Quu @ kt)
-        Vx = Qx + Kt.T @ Quu @ kt + Kt.T @ Qu + Qxu @ kt
-        Vxx = Qxx + Kt.T @ Quu @ Kt + Qxu @ Kt + Kt.T @ Qxu.T
+        Quu_k = Quu @ kt
+        expected += (kt @ Qu, 0.5 * kt @ Quu_k)
+        Vx = Qx + Kt.T @ (Quu_k + Qu) + Qxu @ kt
+        QxuK = Qxu @ Kt
+        Vxx = Qxx + Kt.T @ Quu @ Kt + QxuK + QxuK.T
         Vxx = 0.5 * (Vxx + Vxx.T)
     return BackwardPass(k, K, expected, Vx, Vxx)

@@ -86,3 +86,14 @@ def test_box_qp():
     np.testing.assert_allclose(one.x, [1.0, -1.5], atol=1e-10)
     np.testing.assert_array_equal(one.free, [False, True])
     assert box_qp(-H, g, np.full(2, -1.0), np.full(2, 1.0)) is None
+
+
+@pytest.mark.parametrize("kind", [Regularization.STATE_CONTROL, Regularization.VALUE])
+def test_state_control_regularisation(kind):
+    # With A = B = 1, mu B^T B = mu: at t = 1, Quu = 2 + 1 and Qxu = 1 + 1, so k_1 = -1/3 and
+    # K_1 = -2/3.
+    A, B, cost, u = _problem()
+    bp = backward_pass(A, B, cost, u, np.array([-10.0]), np.array([10.0]), mu=1.0,
+                       regularization=kind)
+    assert bp.k[1, 0] == pytest.approx(-1.0 / 3.0, abs=_EXACT)
+    assert bp.K[1, 0, 0] == pytest.approx(-2.0 / 3.0, abs=_EXACT)
