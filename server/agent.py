@@ -22,13 +22,14 @@ from __future__ import annotations
 import copy
 import math
 import threading
+import time
 from collections.abc import Mapping, Sequence
 
 import mujoco
 import numpy as np
 
 from recede.server.cost import term_values
-from recede.server.errors import InvalidArgumentError
+from recede.server.errors import InvalidArgumentError, NotFoundError
 from recede.server.parameters import CostConfig
 from recede.server.planners import (
     IterationStats,
@@ -41,7 +42,7 @@ from recede.server.planners import (
 )
 from recede.server.registry import load_task
 from recede.server.rollout import RolloutEngine
-from recede.server.settings import AgentSettings, SettingsError, parse_settings
+from recede.server.settings import AgentSettings, SettingsError, parse_settings, to_numerics
 from recede.server.spec import SelectionParameter
 from recede.server.state import State
 from recede.server.task import Rollout, Task
@@ -106,6 +107,24 @@ class Agent:
         nthread: int | None = None,
     ):
         self.task = load_task(task) if isinstance(task, str) else task
+        self.model = self.task.model
+        self._data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)
+        self._seed = np.random.SeedSequence(seed)
+        planner_seed, task_seed = self._seed.spawn(2)
+        self._task_rng = np.random.default_rng(task_seed)
+        self._nthread = nthread
+        self._lock = threading.RLock()  # plant data, state and config
+        self._plan_lock = threading.Lock()  # planner iterations
+        self._stats: IterationStats | None = None
+        self._background: _BackgroundPlanner | None = None
+        self.planner: Planner | None = None
+        self._build_planner(planner, settings, planner_seed)
+        self._config = self._defaults
+        self.reset()
+
+    def _build_planner(self, planner, settings, seed: np.random.SeedSequence) -> None:
+        """Parses settings and builds the planning model and planner (holding no lock)."""
         spec = self.task.spec
         overrides = _normalise_settings(settings)
         prefixes = ("agent_", "task_risk") + tuple(p + "_" for p in settings_by_prefix())
@@ -116,10 +135,8 @@ class Agent:
                     f"settings ({', '.join(p + '_*' for p in settings_by_prefix())})"
                 )
         try:
-            self.settings: AgentSettings = parse_settings(
-                AgentSettings, "agent", overrides, base=spec.agent
-            )
-            cls = planner_class(planner if planner is not None else self.settings.planner)
+            agent_settings = parse_settings(AgentSettings, "agent", overrides, base=spec.agent)
+            cls = planner_class(planner if planner is not None else agent_settings.planner)
             planner_config = planner_settings(cls, spec.planner_numerics, overrides)
         except SettingsError as e:
             raise InvalidArgumentError(str(e)) from None
@@ -129,38 +146,86 @@ class Agent:
             if len(risk) != 1 or not math.isfinite(risk[0]):
                 raise InvalidArgumentError(f"setting 'task_risk' takes one finite value, got {risk}")
             defaults = CostConfig(defaults.weights, risk[0], defaults.params)
-        self._defaults = defaults
-        self._config = defaults
 
-        self.model = self.task.model
-        self._data = mujoco.MjData(self.model)
-        self._scratch = mujoco.MjData(self.model)
-        planner_rng, self._task_rng = (np.random.default_rng(s)
-                                       for s in np.random.SeedSequence(seed).spawn(2))
-        self.planning_model = copy.deepcopy(self.model)
-        self.planning_model.opt.timestep = self.settings.timestep
-        if self.settings.integrator >= 0:
-            self.planning_model.opt.integrator = self.settings.integrator
-        if self.settings.differentiable == 1 or (
-            self.settings.differentiable == -1 and cls.differentiable
+        planning_model = copy.deepcopy(self.model)
+        planning_model.opt.timestep = agent_settings.timestep
+        if agent_settings.integrator >= 0:
+            planning_model.opt.integrator = agent_settings.integrator
+        if agent_settings.differentiable == 1 or (
+            agent_settings.differentiable == -1 and cls.differentiable
         ):
             # Smoother contact impedance makes finite-difference derivatives informative (MJPC's
             # MakeDifferentiable); only the planning copy changes, never the plant.
             for field in ("geom_solimp", "jnt_solimp", "pair_solimp"):
-                getattr(self.planning_model, field)[:, 0] = 0.0
+                getattr(planning_model, field)[:, 0] = 0.0
         problem = PlanningProblem(
             task=self.task,
-            model=self.planning_model,
-            engine=RolloutEngine(self.planning_model, nthread),
-            horizon_steps=self.settings.horizon_steps,
+            model=planning_model,
+            engine=RolloutEngine(planning_model, self._nthread),
+            horizon_steps=agent_settings.horizon_steps,
             ctrl_lower=self.model.actuator_ctrlrange[:, 0].copy(),
             ctrl_upper=self.model.actuator_ctrlrange[:, 1].copy(),
         )
-        self.planner: Planner = cls(problem, planner_config, planner_rng)
-        self._lock = threading.RLock()  # plant data, state and config
-        self._plan_lock = threading.Lock()  # planner iterations
-        self._stats: IterationStats | None = None
-        self.reset()
+        try:
+            new_planner = cls(problem, planner_config, np.random.default_rng(seed))
+        except Exception:
+            problem.engine.close()
+            raise
+        old, self.planner = self.planner, new_planner
+        self.settings: AgentSettings = agent_settings
+        self.planning_model = planning_model
+        self._defaults = defaults
+        if old is not None:
+            old.close()
+
+    def set_planner(
+        self,
+        planner: str | int,
+        settings: Mapping[str, float | Sequence[float]] | None = None,
+    ) -> None:
+        """Switches planner (and settings) at run time; the plan starts over, state is kept.
+
+        Raises:
+            NotFoundError, InvalidArgumentError: nothing changes.
+        """
+        background = self._background is not None
+        self.stop_planning()
+        with self._plan_lock, self._lock:
+            self._build_planner(planner, settings, self._seed.spawn(1)[0])
+            self.planner.reset(self._data.ctrl.copy() if self.model.nu else None)
+            self._stats = None
+        if background:
+            self.start_planning()
+
+    def planner_settings(self) -> dict[str, tuple[float, ...]]:
+        """The active planner's and the agent's settings, by full numeric name."""
+        out = to_numerics(self.settings, "agent")
+        out.update(to_numerics(self.planner.settings, self.planner.prefix))
+        out["task_risk"] = (self._config.risk,)
+        return out
+
+    # -- background planning ---------------------------------------------------------------------
+
+    @property
+    def planning(self) -> bool:
+        """Whether background planning is running."""
+        return self._background is not None
+
+    def start_planning(self) -> None:
+        """Plans continuously in a background thread from the latest state (idempotent)."""
+        if self._background is None:
+            self._background = _BackgroundPlanner(self)
+
+    def stop_planning(self) -> None:
+        """Stops background planning and waits for the running iteration (idempotent)."""
+        background, self._background = self._background, None
+        if background is not None:
+            background.stop()
+
+    @property
+    def iterations_per_second(self) -> float:
+        """Background planning rate over the last second (0 when not planning)."""
+        return 0.0 if self._background is None else self._background.rate()
 
     # -- lifecycle ------------------------------------------------------------------------------
 
@@ -182,7 +247,8 @@ class Agent:
             self._state = State.from_data(self._data)
 
     def close(self) -> None:
-        """Releases the planner's threads."""
+        """Stops background planning and releases the planner's threads."""
+        self.stop_planning()
         self.planner.close()
 
     def __enter__(self) -> Agent:
@@ -221,8 +287,15 @@ class Agent:
             InvalidArgumentError: naming the field, the expected and the received size, or a
                 non-finite value.
         """
+        checked = self._check_state(time, qpos, qvel, act, mocap_pos, mocap_quat, userdata)
+        with self._lock:
+            self._write_state(checked)
+            return self._finish_state_change()
+
+    def _check_state(self, time, qpos, qvel, act, mocap_pos, mocap_quat, userdata) -> dict:
+        """Validates state fields; returns those given, shaped (mocap quaternions normalised)."""
         m = self.model
-        checked: dict[str, np.ndarray] = {}
+        checked: dict = {}
         for name, value, shape in (
             ("qpos", qpos, (m.nq,)),
             ("qvel", qvel, (m.nv,)),
@@ -243,16 +316,84 @@ class Agent:
             time = float(time)
             if not math.isfinite(time):
                 raise InvalidArgumentError(f"time: must be finite, got {time}")
-        with self._lock:
-            d = self._data
-            if time is not None:
-                d.time = time
-            for name, value in checked.items():
+            checked["time"] = time
+        return checked
+
+    def _write_state(self, checked: dict) -> None:
+        d = self._data
+        for name, value in checked.items():
+            if name == "time":
+                d.time = value
+            else:
                 getattr(d, name)[:] = value
-            mujoco.mj_forward(m, d)
-            self._transition()
-            self._state = State.from_data(d)
-            return self._state
+
+    def _finish_state_change(self) -> State:
+        mujoco.mj_forward(self.model, self._data)
+        self._transition()
+        self._state = State.from_data(self._data)
+        return self._state
+
+    def update(
+        self,
+        state: Mapping[str, object] | None = None,
+        cost_weights: Mapping[str, float] | None = None,
+        parameters: Mapping[str, float | int | str] | None = None,
+        mode: str | None = None,
+        mocap: Mapping[str, tuple[object, object]] | None = None,
+    ) -> State:
+        """Applies state, weights, parameters, mode and mocap poses together, or nothing.
+
+        Everything is validated first; then all changes land under one lock, so no planner
+        iteration or reader sees part of them.
+
+        Args:
+            state: ``set_state`` keyword arguments.
+            cost_weights: term name to weight.
+            parameters: task parameter name to value.
+            mode: mode name.
+            mocap: mocap body name to ``(pos or None, quat or None)``, applied after ``state``.
+
+        Returns:
+            The new state.
+        """
+        state = dict(state or {})
+        checked = self._check_state(*(state.pop(k, None) for k in (
+            "time", "qpos", "qvel", "act", "mocap_pos", "mocap_quat", "userdata")))
+        if state:
+            raise InvalidArgumentError(f"state: unknown field(s) {', '.join(state)}")
+        poses = []
+        mocap_ids = {
+            mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, b): int(i)
+            for b, i in enumerate(self.model.body_mocapid) if i >= 0
+        }
+        for body, (pos, quat) in (mocap or {}).items():
+            if body not in mocap_ids:
+                raise NotFoundError("mocap body", body, mocap_ids)
+            index = mocap_ids[body]
+            pos = None if pos is None or not len(pos) else _array(f"mocap['{body}'].pos", pos, (3,))
+            quat = None if quat is None or not len(quat) else _array(
+                f"mocap['{body}'].quat", quat, (4,))
+            if quat is not None:
+                if not np.linalg.norm(quat) > 0:
+                    raise InvalidArgumentError(f"mocap['{body}'].quat: must be non-zero")
+                quat = quat / np.linalg.norm(quat)
+            poses.append((index, pos, quat))
+        with self._lock:
+            config = self._config
+            if cost_weights:
+                config = config.with_weights(self.task.spec, cost_weights)
+            if parameters:
+                config = config.with_parameters(self.task.spec, parameters)
+            if mode is not None:
+                config = config.with_mode(self.task.spec, mode)
+            self._write_state(checked)
+            for index, pos, quat in poses:
+                if pos is not None:
+                    self._data.mocap_pos[index] = pos
+                if quat is not None:
+                    self._data.mocap_quat[index] = quat
+            self._config = config
+            return self._finish_state_change()
 
     def _transition(self) -> None:
         """Runs the task's transition on the forwarded plant data (holding the lock)."""
@@ -451,3 +592,35 @@ class Agent:
         """
         with self._lock:
             self._config = self._config.with_mode(self.task.spec, mode)
+
+
+class _BackgroundPlanner:
+    """A thread that runs planner iterations back to back until stopped."""
+
+    def __init__(self, agent: Agent):
+        self._agent = agent
+        self._stop = threading.Event()
+        self._times: list[float] = []
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="recede-planner", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self._agent.planner_step()
+                now = time.perf_counter()
+                self._times.append(now)
+                if len(self._times) > 1000:
+                    del self._times[:500]
+        except BaseException as e:  # surfaced through stats; the server keeps running
+            self.error = e
+
+    def rate(self) -> float:
+        now = time.perf_counter()
+        recent = [t for t in self._times[-1000:] if now - t <= 1.0]
+        return float(len(recent))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()

@@ -113,6 +113,23 @@ def parse_settings(
     return dataclasses.replace(start, **changes)
 
 
+def to_numerics(obj: Any, prefix: str) -> dict[str, tuple[float, ...]]:
+    """A settings object as full numeric names to values (the inverse of parse_settings)."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        out[f"{prefix}_{f.name}"] = tuple(float(x) for x in v) if isinstance(v, tuple) else (
+            float(v),)
+    return out
+
+
+def documented(cls: type, prefix: str) -> list[tuple[str, tuple[float, ...], str]]:
+    """``(full name, default values, doc)`` of every setting of a settings class."""
+    defaults = to_numerics(cls(), prefix)
+    return [(f"{prefix}_{f.name}", defaults[f"{prefix}_{f.name}"], f.metadata["doc"])
+            for f in dataclasses.fields(cls)]
+
+
 INTEGRATORS = {0: "Euler", 1: "RK4", 2: "implicit", 3: "implicitfast"}
 
 

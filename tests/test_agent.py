@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import mujoco
 import numpy as np
@@ -251,3 +252,53 @@ def test_differentiable_planning_model():
         agent = Agent(make_task(point_xml()), planner=planner, settings=settings)
         assert (agent.planning_model.geom_solimp[:, 0] == 0).all() == softened, planner
         assert (agent.model.geom_solimp[:, 0] > 0).all()  # the plant is never changed
+
+
+def test_set_planner_keeps_state_and_weights(agent):
+    agent.set_state(qpos=[0.1, 0.0])
+    agent.set_cost_weights({"Control": 0.5})
+    agent.set_planner("ilqg", {"ilqg_num_rollouts": 3, "agent_horizon": 0.3})
+    assert agent.planner.name == "ilqg" and agent.planner.settings.num_rollouts == 3
+    assert agent.settings.horizon_steps == 31
+    np.testing.assert_array_equal(agent.state.qpos, [0.1, 0.0])
+    assert agent.cost_weights["Control"] == 0.5
+    assert agent.planner_settings()["ilqg_num_rollouts"] == (3.0,)
+    agent.planner_step()
+    with pytest.raises(NotFoundError, match="planner 'nope'"):
+        agent.set_planner("nope")
+    assert agent.planner.name == "ilqg"  # a rejected switch changes nothing
+
+
+def test_background_planning(agent):
+    agent.start_planning()
+    try:
+        deadline = time.monotonic() + 10
+        while (agent.stats is None or agent.stats.iteration < 5) and time.monotonic() < deadline:
+            agent.get_action()
+            time.sleep(0.005)
+        assert agent.stats.iteration >= 5 and agent.planning
+        assert agent.iterations_per_second > 0
+    finally:
+        agent.stop_planning()
+    count = agent.stats.iteration
+    time.sleep(0.05)
+    assert agent.stats.iteration == count and not agent.planning
+
+
+def test_update_is_atomic(agent):
+    state = agent.update(state={"qpos": [0.2, 0.1]}, cost_weights={"Control": 2.0},
+                         parameters={"Goal": 0.3}, mode="Walk",
+                         mocap={"goal": ([0.1, 0.0, 0.1], [1, 1, 1, 1])})
+    np.testing.assert_array_equal(state.qpos, [0.2, 0.1])
+    np.testing.assert_array_equal(state.mocap_pos[0], [0.1, 0.0, 0.1])
+    np.testing.assert_array_equal(state.mocap_quat[0], [0.5, 0.5, 0.5, 0.5])
+    assert agent.cost_weights["Control"] == 2.0 and agent.mode == "Walk"
+    before, weights = agent.state, agent.cost_weights
+    for bad, error in [(dict(mode="Fly"), NotFoundError),
+                       (dict(mocap={"nobody": ([0, 0, 0], None)}), NotFoundError),
+                       (dict(parameters={"Goal": 5.0}), OutOfRangeError),
+                       (dict(state={"qpos": [1.0]}), InvalidArgumentError)]:
+        with pytest.raises(error):
+            agent.update(state={"qvel": [1.0, 1.0]}, cost_weights={"Control": 9.0}, **bad)
+        _same_state(agent.state, before)
+        assert agent.cost_weights == weights
