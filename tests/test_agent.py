@@ -298,7 +298,9 @@ def test_update_is_atomic(agent):
                        (dict(mocap={"nobody": ([0, 0, 0], None)}), NotFoundError),
                        (dict(parameters={"Goal": 5.0}), OutOfRangeError),
                        (dict(state={"qpos": [1.0]}), InvalidArgumentError)]:
+        call = dict(state={"qvel": [1.0, 1.0]}, cost_weights={"Control": 9.0})
+        call.update(bad)
         with pytest.raises(error):
-            agent.update(state={"qvel": [1.0, 1.0]}, cost_weights={"Control": 9.0}, **bad)
+            agent.update(**call)
         _same_state(agent.state, before)
         assert agent.cost_weights == weights
