@@ -69,6 +69,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0 if result.success is None or result.success.success else 1
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from recede.server.serve import serve
+
+    if args.workers < 1 or args.max_agents < 1:
+        print("recede: --workers and --max-agents must be >= 1", file=sys.stderr)
+        return 2
+    return serve(args.host, args.port, args.workers, args.max_agents)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``recede``."""
     parser = argparse.ArgumentParser(
@@ -99,6 +108,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="also write the summary as JSON")
     p.add_argument("--plot", metavar="FILE", help="also write a PNG of costs and controls")
     p.set_defaults(run=_cmd_demo)
+
+    p = sub.add_parser(
+        "serve",
+        help="run the gRPC agent server",
+        description="Serve recede.v1.Agent (plus gRPC health and reflection) until SIGTERM or "
+        "SIGINT. Prints 'recede listening on HOST:PORT' once ready. Binds loopback unless told "
+        "otherwise.",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=50051, help="port (default 50051; 0 picks one)")
+    p.add_argument("--workers", type=int, default=8, help="RPC worker threads (default 8)")
+    p.add_argument("--max-agents", type=int, default=16, help="agents at once (default 16)")
+    p.set_defaults(run=_cmd_serve)
     return parser
 
 

@@ -1,0 +1,247 @@
+"""The gRPC agent server on loopback: RPCs, error codes, health and many agents."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from recede.server.serve import SERVICE_NAME, create_server
+from recede.server.wire import array
+from recede.v1 import agent_pb2 as pb
+from recede.v1 import agent_pb2_grpc
+
+TIMEOUT = 30.0  # seconds per call: generous for a loaded CI machine, never infinite
+
+
+@pytest.fixture(scope="module")
+def server():
+    srv = create_server("127.0.0.1", 0, workers=8, max_agents=4)
+    yield srv
+    srv.stop(grace=None)
+
+
+@pytest.fixture(scope="module")
+def stub(server):
+    channel = grpc.insecure_channel(f"127.0.0.1:{server.port}")
+    grpc.channel_ready_future(channel).result(timeout=TIMEOUT)
+    yield agent_pb2_grpc.AgentStub(channel)
+    channel.close()
+
+
+@pytest.fixture
+def cartpole(stub):
+    response = stub.CreateAgent(pb.CreateAgentRequest(task_id="cartpole", seed=1), timeout=TIMEOUT)
+    yield response
+    stub.CloseAgent(pb.CloseAgentRequest(agent_id=response.agent_id), timeout=TIMEOUT)
+
+
+def _code(call, *args):
+    with pytest.raises(grpc.RpcError) as e:
+        call(*args, timeout=TIMEOUT)
+    return e.value.code(), e.value.details()
+
+
+def test_create_agent_describes_the_task(cartpole):
+    assert cartpole.task_id == "cartpole" and cartpole.planner == "sampling"
+    assert (cartpole.model.nq, cartpole.model.nv, cartpole.model.nu) == (2, 2, 1)
+    assert [t.name for t in cartpole.cost_terms] == ["Vertical", "Centered", "Velocity", "Control"]
+    assert cartpole.parameters[0].name == "Goal" and cartpole.parameters[0].upper == 1.5
+    np.testing.assert_array_equal(array(cartpole.model.ctrl_range), [[-1.0, 1.0]])
+    assert list(cartpole.modes) == ["default_mode"]
+
+
+def test_state_plan_action_step(stub, cartpole):
+    agent = cartpole.agent_id
+    state = stub.SetState(pb.SetStateRequest(agent_id=agent, state=pb.State(
+        qpos=[0.1, 3.0], qvel=[0.0, 0.0])), timeout=TIMEOUT).state
+    assert list(state.qpos) == [0.1, 3.0] and state.time == 0.0
+    stats = stub.PlannerStep(pb.PlannerStepRequest(agent_id=agent, iterations=3),
+                             timeout=TIMEOUT).stats
+    assert stats.iterations == 3 and np.isfinite(stats.best_return)
+    action = stub.GetAction(pb.GetActionRequest(agent_id=agent), timeout=TIMEOUT).action
+    assert len(action) == 1 and -1.0 <= action[0] <= 1.0
+    stepped = stub.Step(pb.StepRequest(agent_id=agent, steps=3), timeout=TIMEOUT).state
+    assert stepped.time == pytest.approx(3 * 0.002)
+    traj = stub.GetBestTrajectory(pb.GetBestTrajectoryRequest(agent_id=agent), timeout=TIMEOUT)
+    T = cartpole.model.horizon_steps
+    assert traj.steps == T and array(traj.states).shape == (T, 4)
+    assert array(traj.actions).shape == (T - 1, 1)
+    reset = stub.Reset(pb.ResetRequest(agent_id=agent), timeout=TIMEOUT).state
+    assert list(reset.qpos) == pytest.approx([0.0, np.pi])
+
+
+def test_weights_parameters_modes_residuals(stub, cartpole):
+    agent = cartpole.agent_id
+    stub.SetTaskParameters(pb.SetTaskParametersRequest(agent_id=agent, parameters={
+        "Goal": pb.TaskParameterValue(numeric=1.0)}), timeout=TIMEOUT)
+    got = stub.GetTaskParameters(pb.GetTaskParametersRequest(agent_id=agent), timeout=TIMEOUT)
+    assert got.parameters["Goal"].numeric == 1.0
+    stub.SetCostWeights(pb.SetCostWeightsRequest(agent_id=agent, cost_weights={"control": 2.0}),
+                        timeout=TIMEOUT)
+    costs = stub.GetCostValuesAndWeights(pb.GetCostValuesAndWeightsRequest(agent_id=agent),
+                                         timeout=TIMEOUT)
+    assert costs.values_weights["Control"].weight == 2.0
+    assert costs.total == pytest.approx(sum(
+        v.value * v.weight for v in costs.values_weights.values()))
+    residuals = stub.GetResiduals(pb.GetResidualsRequest(agent_id=agent), timeout=TIMEOUT).values
+    assert list(residuals["Centered"].values) == pytest.approx([-1.0])  # cart at 0, goal at 1
+    stub.SetMode(pb.SetModeRequest(agent_id=agent, mode="default_mode"), timeout=TIMEOUT)
+    assert stub.GetMode(pb.GetModeRequest(agent_id=agent), timeout=TIMEOUT).mode == "default_mode"
+
+
+def test_planner_control(stub, cartpole):
+    agent = cartpole.agent_id
+    stub.SetPlanner(pb.SetPlannerRequest(agent_id=agent, planner="ilqg", settings={
+        "agent_integrator": pb.Values(values=[0]), "ilqg_num_rollouts": pb.Values(values=[4])}),
+        timeout=TIMEOUT)
+    settings = stub.GetPlannerSettings(pb.GetPlannerSettingsRequest(agent_id=agent),
+                                       timeout=TIMEOUT)
+    assert settings.planner == "ilqg" and list(settings.settings["ilqg_num_rollouts"].values) == [4]
+    stub.StartPlanning(pb.StartPlanningRequest(agent_id=agent), timeout=TIMEOUT)
+    try:
+        code, details = _code(stub.PlannerStep, pb.PlannerStepRequest(agent_id=agent))
+        assert code == grpc.StatusCode.FAILED_PRECONDITION and "StopPlanning" in details
+        for _ in range(200):
+            stats = stub.GetPlannerStats(pb.GetPlannerStatsRequest(agent_id=agent),
+                                         timeout=TIMEOUT).stats
+            if stats.iterations >= 3:
+                break
+            stub.GetAction(pb.GetActionRequest(agent_id=agent), timeout=TIMEOUT)
+        assert stats.iterations >= 3
+    finally:
+        stub.StopPlanning(pb.StopPlanningRequest(agent_id=agent), timeout=TIMEOUT)
+
+
+@pytest.mark.parametrize("request_,code,text", [
+    (pb.SetStateRequest(agent_id="{id}", state=pb.State(qpos=[1, 2, 3])),
+     grpc.StatusCode.INVALID_ARGUMENT, "qpos: expected 2 values"),
+    (pb.SetStateRequest(agent_id="{id}", state=pb.State(qvel=[float("nan"), 0])),
+     grpc.StatusCode.INVALID_ARGUMENT, "qvel: values must be finite"),
+    (pb.SetCostWeightsRequest(agent_id="{id}", cost_weights={"Vertically": 1.0}),
+     grpc.StatusCode.NOT_FOUND, "Velocity"),
+    (pb.SetTaskParametersRequest(agent_id="{id}", parameters={
+        "Goal": pb.TaskParameterValue(numeric=9.0)}), grpc.StatusCode.OUT_OF_RANGE, "[-1.5, 1.5]"),
+    (pb.SetModeRequest(agent_id="{id}", mode="Run"), grpc.StatusCode.NOT_FOUND, "default_mode"),
+    (pb.SetPlannerRequest(agent_id="{id}", planner="mppi"), grpc.StatusCode.NOT_FOUND, "ilqg"),
+    (pb.GetStateRequest(agent_id="nope"), grpc.StatusCode.NOT_FOUND, "agent 'nope' not found"),
+])
+def test_errors_have_status_codes_and_change_nothing(stub, cartpole, request_, code, text):
+    agent = cartpole.agent_id
+    if request_.agent_id == "{id}":
+        request_.agent_id = agent
+    before = stub.GetState(pb.GetStateRequest(agent_id=agent), timeout=TIMEOUT).state
+    method = getattr(stub, type(request_).__name__.removesuffix("Request"))
+    got_code, details = _code(method, request_)
+    assert got_code == code and text in details
+    after = stub.GetState(pb.GetStateRequest(agent_id=agent), timeout=TIMEOUT).state
+    assert after == before
+
+
+def test_create_errors(stub):
+    code, details = _code(stub.CreateAgent, pb.CreateAgentRequest(task_id="nosuch"))
+    assert code == grpc.StatusCode.NOT_FOUND and "cartpole" in details
+    code, details = _code(stub.CreateAgent, pb.CreateAgentRequest(
+        task_id="cartpole", settings={"sampling_trajectoris": pb.Values(values=[3])}))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "sampling_trajectoris" in details
+    xml = '<mujoco><include file="/etc/passwd"/></mujoco>'
+    code, details = _code(stub.CreateAgent, pb.CreateAgentRequest(
+        task_id="cartpole", model=pb.Model(xml=xml)))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "server's files" in details
+    code, details = _code(stub.CreateAgent, pb.CreateAgentRequest(
+        task_id="cartpole", model=pb.Model(xml="<mujoco><worldbody></mujoco>")))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+
+
+def test_client_model_lacking_what_the_residual_needs_is_rejected(stub):
+    from recede.server.registry import task_definition
+
+    xml = open(task_definition("particle").xml_path.parent / "model.xml").read()
+    xml = xml.replace('mocap="true"', "")  # the residual needs the mocap goal
+    task_xml = open(task_definition("particle").xml_path).read().replace(
+        '<include file="model.xml"/>', xml[xml.index("<option"):xml.rindex("</mujoco>")]).replace(
+        ' mpos="0.2 0.15 0.01"', "")
+    code, details = _code(stub.CreateAgent, pb.CreateAgentRequest(
+        task_id="particle", model=pb.Model(xml=task_xml)))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT, details
+    assert "mocap body" in details and "'goal'" in details
+
+
+def test_many_agents_without_cross_talk_and_a_limit(stub, server):
+    held = len(stub.ListAgents(pb.ListAgentsRequest(), timeout=TIMEOUT).agents)
+    ids = [stub.CreateAgent(pb.CreateAgentRequest(task_id="particle"), timeout=TIMEOUT).agent_id
+           for _ in range(server.service.max_agents - held)]  # up to the limit (4 here)
+    try:
+        stub.SetState(pb.SetStateRequest(agent_id=ids[0], state=pb.State(qpos=[0.1, 0.1])),
+                      timeout=TIMEOUT)
+        others = [stub.GetState(pb.GetStateRequest(agent_id=i), timeout=TIMEOUT).state.qpos
+                  for i in ids[1:]]
+        assert all(list(q) == pytest.approx([-0.2, -0.15]) for q in others)
+        listed = stub.ListAgents(pb.ListAgentsRequest(), timeout=TIMEOUT).agents
+        assert {a.agent_id for a in listed} >= set(ids)
+        code, details = _code(stub.CreateAgent, pb.CreateAgentRequest(task_id="particle"))
+        assert code == grpc.StatusCode.RESOURCE_EXHAUSTED and "max-agents" in details
+    finally:
+        for i in ids:
+            stub.CloseAgent(pb.CloseAgentRequest(agent_id=i), timeout=TIMEOUT)
+
+
+def test_catalogues(stub):
+    tasks = {t.task_id: t for t in stub.ListTasks(pb.ListTasksRequest(), timeout=TIMEOUT).tasks}
+    assert tasks["swimmer"].planner == "ilqg"
+    planners = stub.ListPlanners(pb.ListPlannersRequest(), timeout=TIMEOUT).planners
+    assert [p.name for p in planners] == ["sampling", "gradient", "ilqg"]
+    sampling = {s.name: s for s in planners[0].settings}
+    assert list(sampling["sampling_trajectories"].default) == [10.0]
+
+
+def test_health_per_agent(server, stub, cartpole):
+    channel = grpc.insecure_channel(f"127.0.0.1:{server.port}")
+    health = health_pb2_grpc.HealthStub(channel)
+    serving = health_pb2.HealthCheckResponse.SERVING
+    assert health.Check(health_pb2.HealthCheckRequest(service=""), timeout=TIMEOUT).status == serving
+    assert health.Check(health_pb2.HealthCheckRequest(service=SERVICE_NAME),
+                        timeout=TIMEOUT).status == serving
+    agent = health_pb2.HealthCheckRequest(service=f"{SERVICE_NAME}/{cartpole.agent_id}")
+    assert health.Check(agent, timeout=TIMEOUT).status == serving
+    channel.close()
+
+
+def test_recede_serve_announces_and_stops_on_sigterm():
+    proc = subprocess.Popen([sys.executable, "-m", "recede.server.cli", "serve", "--port", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("recede listening on 127.0.0.1:")
+        port = int(line.rsplit(":", 1)[1])
+        channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+        grpc.channel_ready_future(channel).result(timeout=TIMEOUT)
+        stub = agent_pb2_grpc.AgentStub(channel)
+        assert stub.ListAgents(pb.ListAgentsRequest(), timeout=TIMEOUT).agents == []
+        channel.close()
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=30) == 0
+
+
+def test_generated_code_matches_the_proto(tmp_path):
+    # The installed recede.v1 modules are what protoc makes of proto/ now (never stale).
+    from importlib import resources
+    from pathlib import Path
+
+    from grpc_tools import protoc
+
+    import recede.v1
+
+    root = Path(__file__).resolve().parents[1] / "proto"
+    well_known = str(resources.files("grpc_tools") / "_proto")
+    assert protoc.main(["grpc_tools.protoc", f"-I{root}", f"-I{well_known}",
+                        f"--python_out={tmp_path}", f"--grpc_python_out={tmp_path}",
+                        "recede/v1/agent.proto"]) == 0
+    installed = Path(recede.v1.__file__).parent
+    for name in ("agent_pb2.py", "agent_pb2_grpc.py"):
+        assert (tmp_path / "recede/v1" / name).read_text() == (installed / name).read_text(), name
