@@ -1,0 +1,366 @@
+"""A thin Python client of the agent server, shaped like MJPC's ``mujoco_mpc.agent.Agent``.
+
+numpy in, numpy and dataclasses out (never protos); every call carries a deadline; every server
+error is raised as :class:`AgentError` with its status code. Without a server address the client
+starts a private ``recede serve`` subprocess on a free loopback port and stops it on close.
+
+    with Agent("cartpole") as agent:
+        agent.set_state(qpos=[0.0, 3.1], qvel=[0.0, 0.0])
+        agent.planner_step()
+        action = agent.get_action()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import subprocess
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import grpc
+import numpy as np
+
+from recede.server.state import State
+from recede.server.wire import array, parameter_message, settings_message, state_message
+from recede.v1 import agent_pb2 as pb
+from recede.v1 import agent_pb2_grpc
+
+DEFAULT_TIMEOUT = 30.0  # seconds per call
+
+
+class AgentError(Exception):
+    """A failed call: the server's status code and message.
+
+    Attributes:
+        code: the ``grpc.StatusCode``.
+        details: the server's message.
+    """
+
+    def __init__(self, code: grpc.StatusCode, details: str):
+        super().__init__(f"{code.name}: {details}")
+        self.code, self.details = code, details
+
+
+@dataclass(frozen=True)
+class BestTrajectory:
+    """The plan's predicted trajectory.
+
+    Attributes:
+        times: ``(T,)`` s.
+        states: ``(T, nq + nv + na)``.
+        actions: ``(T - 1, nu)``.
+        costs: ``(T,)`` risk-transformed stage costs.
+        traces: ``(T, ntrace, 3)`` m.
+        total_return: mean of ``costs``.
+    """
+
+    times: np.ndarray
+    states: np.ndarray
+    actions: np.ndarray
+    costs: np.ndarray
+    traces: np.ndarray
+    total_return: float
+
+
+@dataclass(frozen=True)
+class PlannerStats:
+    """Statistics of the last planning iteration (see ``recede.v1.PlannerStats``)."""
+
+    iterations: int
+    best_return: float
+    nominal_return: float
+    improvement: float
+    failed: int
+    iteration_seconds: float
+    phases: dict
+    iterations_per_second: float
+
+
+def _stats(message: pb.PlannerStats) -> PlannerStats:
+    return PlannerStats(message.iterations, message.best_return, message.nominal_return,
+                        message.improvement, message.failed, message.iteration_seconds,
+                        dict(message.phases), message.iterations_per_second)
+
+
+def _state(message: pb.State) -> State:
+    def a(values, shape=None):
+        out = np.asarray(values, dtype=float)
+        return out.reshape(shape) if shape else out
+
+    return State(
+        time=message.time, qpos=a(message.qpos), qvel=a(message.qvel), act=a(message.act),
+        mocap_pos=a(message.mocap_pos, (-1, 3)), mocap_quat=a(message.mocap_quat, (-1, 4)),
+        userdata=a(message.userdata),
+    )
+
+
+def start_server(timeout: float = DEFAULT_TIMEOUT) -> tuple[subprocess.Popen, str]:
+    """Starts ``recede serve`` on a free loopback port; returns the process and its address."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "recede.server.cli", "serve", "--port", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    line = proc.stdout.readline()
+    if not line.startswith("recede listening on "):
+        proc.kill()
+        raise RuntimeError(f"recede serve did not start: {line}{proc.stderr.read()}")
+    return proc, line.split("recede listening on ", 1)[1].strip()
+
+
+class Agent(contextlib.AbstractContextManager):
+    """One agent on a server.
+
+    Args:
+        task_id: the task to create an agent for (ignored when attaching with ``agent_id``).
+        server_address: ``host:port`` of a running server; None starts a private one.
+        agent_id: attach to this existing agent instead of creating one (it is then not closed).
+        planner: planner name (default: the task's).
+        settings: setting overrides by full numeric name.
+        seed: random seed of the agent.
+        model_xml: a self-contained task MJCF to use instead of the task's own.
+        timeout: deadline of every call (s).
+
+    Raises:
+        AgentError: the server rejected the agent (unknown task, bad settings, ...).
+    """
+
+    def __init__(
+        self,
+        task_id: str | None = None,
+        *,
+        server_address: str | None = None,
+        agent_id: str | None = None,
+        planner: str | None = None,
+        settings: Mapping[str, float | Sequence[float]] | None = None,
+        seed: int = 0,
+        model_xml: str | None = None,
+        timeout: float = DEFAULT_TIMEOUT,
+    ):
+        self.timeout = timeout
+        self._process = None
+        if server_address is None:
+            self._process, server_address = start_server(timeout)
+        self.server_address = server_address
+        self._channel = grpc.insecure_channel(server_address)
+        try:
+            grpc.channel_ready_future(self._channel).result(timeout=timeout)
+        except grpc.FutureTimeoutError:
+            self.close()
+            raise RuntimeError(f"no recede server at {server_address} within {timeout} s") from None
+        self._stub = agent_pb2_grpc.AgentStub(self._channel)
+        self._owned = agent_id is None
+        if agent_id is None:
+            if task_id is None:
+                self.close()
+                raise ValueError("give a task_id to create an agent, or an agent_id to attach")
+            overrides = {k: pb.Values(values=list(np.atleast_1d(np.asarray(v, dtype=float))))
+                         for k, v in (settings or {}).items()}
+            request = pb.CreateAgentRequest(task_id=task_id, planner=planner or "",
+                                            settings=overrides, seed=seed)
+            if model_xml is not None:
+                request.model.xml = model_xml
+            try:
+                self.description = self._call("CreateAgent", request)
+            except AgentError:
+                self.close()
+                raise
+            self.agent_id = self.description.agent_id
+        else:
+            self.agent_id = agent_id
+            self.description = None
+            self.get_state()  # fails now, with NOT_FOUND, if there is no such agent
+
+    # -- plumbing -------------------------------------------------------------------------------
+
+    def _call(self, method: str, request):
+        try:
+            return getattr(self._stub, method)(request, timeout=self.timeout)
+        except grpc.RpcError as e:
+            raise AgentError(e.code(), e.details()) from None
+
+    def close(self) -> None:
+        """Closes the agent (if this client created it), the channel and a private server."""
+        if getattr(self, "_owned", False) and getattr(self, "agent_id", None):
+            with contextlib.suppress(AgentError):
+                self._call("CloseAgent", pb.CloseAgentRequest(agent_id=self.agent_id))
+            self._owned = False
+        if getattr(self, "_channel", None) is not None:
+            self._channel.close()
+            self._channel = None
+        if self._process is not None:
+            self._process.terminate()
+            try:
+                self._process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+            self._process = None
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- state, actions, planning ---------------------------------------------------------------
+
+    def set_state(self, *, time=None, qpos=None, qvel=None, act=None, mocap_pos=None,
+                  mocap_quat=None, userdata=None) -> State:
+        """Sets any part of the state (then the server runs ``mj_forward`` and the transition)."""
+        message = pb.State()
+        if time is not None:
+            message.time = float(time)
+        for name, value in (("qpos", qpos), ("qvel", qvel), ("act", act),
+                            ("mocap_pos", mocap_pos), ("mocap_quat", mocap_quat),
+                            ("userdata", userdata)):
+            if value is not None:
+                getattr(message, name).extend(np.asarray(value, dtype=float).ravel().tolist())
+        response = self._call("SetState", pb.SetStateRequest(agent_id=self.agent_id,
+                                                             state=message))
+        return _state(response.state)
+
+    def get_state(self) -> State:
+        """The agent's state."""
+        return _state(self._call("GetState", pb.GetStateRequest(agent_id=self.agent_id)).state)
+
+    def get_action(self, time: float | None = None, averaging_duration: float = 0.0,
+                   nominal_action: bool = False, use_previous_policy: bool = False) -> np.ndarray:
+        """``(nu,)`` the policy's action (see ``Agent.get_action`` of the engine)."""
+        request = pb.GetActionRequest(agent_id=self.agent_id,
+                                      averaging_duration=averaging_duration,
+                                      nominal_action=nominal_action,
+                                      use_previous_policy=use_previous_policy)
+        if time is not None:
+            request.time = float(time)
+        return np.asarray(self._call("GetAction", request).action)
+
+    def planner_step(self, iterations: int = 1, deadline_seconds: float = 0.0) -> PlannerStats:
+        """Runs planner iterations (or iterates until ``deadline_seconds`` of wall time)."""
+        response = self._call("PlannerStep", pb.PlannerStepRequest(
+            agent_id=self.agent_id, iterations=iterations, deadline_seconds=deadline_seconds))
+        return _stats(response.stats)
+
+    def step(self, use_previous_policy: bool = False, steps: int = 1) -> State:
+        """Advances the server's plant ``steps`` physics steps with the policy."""
+        response = self._call("Step", pb.StepRequest(
+            agent_id=self.agent_id, use_previous_policy=use_previous_policy, steps=steps))
+        return _state(response.state)
+
+    def reset(self) -> State:
+        """Resets the plant to its home keyframe and clears the plan."""
+        return _state(self._call("Reset", pb.ResetRequest(agent_id=self.agent_id)).state)
+
+    # -- cost configuration ---------------------------------------------------------------------
+
+    def set_task_parameter(self, name: str, value: float | str) -> None:
+        """Sets one task parameter (a number, or an option name for a selection)."""
+        self.set_task_parameters({name: value})
+
+    def set_task_parameters(self, parameters: Mapping[str, float | str]) -> None:
+        """Sets task parameters (numbers, or option names for selections)."""
+        self._call("SetTaskParameters", pb.SetTaskParametersRequest(
+            agent_id=self.agent_id,
+            parameters={n: parameter_message(v) for n, v in parameters.items()}))
+
+    def get_task_parameters(self) -> dict[str, float | str]:
+        """Task parameters: numbers, or option names for selections."""
+        response = self._call("GetTaskParameters",
+                              pb.GetTaskParametersRequest(agent_id=self.agent_id))
+        return {n: (v.selection if v.WhichOneof("value") == "selection" else v.numeric)
+                for n, v in response.parameters.items()}
+
+    def set_cost_weights(self, weights: Mapping[str, float],
+                         reset_to_defaults: bool = False) -> None:
+        """Changes cost weights (names case-insensitive); optionally resets the others first."""
+        self._call("SetCostWeights", pb.SetCostWeightsRequest(
+            agent_id=self.agent_id, cost_weights=dict(weights),
+            reset_to_defaults=reset_to_defaults))
+
+    def _values_weights(self):
+        return self._call("GetCostValuesAndWeights",
+                          pb.GetCostValuesAndWeightsRequest(agent_id=self.agent_id))
+
+    def get_cost_weights(self) -> dict[str, float]:
+        """Current weight of each cost term."""
+        return {n: v.weight for n, v in self._values_weights().values_weights.items()}
+
+    def get_cost_term_values(self) -> dict[str, float]:
+        """Each term's unweighted norm at the current state."""
+        return {n: v.value for n, v in self._values_weights().values_weights.items()}
+
+    def get_total_cost(self) -> float:
+        """``sum_i w_i n_i`` at the current state."""
+        return self._values_weights().total
+
+    def get_residuals(self) -> dict[str, np.ndarray]:
+        """Each term's residual at the current state."""
+        response = self._call("GetResiduals", pb.GetResidualsRequest(agent_id=self.agent_id))
+        return {n: np.asarray(r.values) for n, r in response.values.items()}
+
+    def set_mode(self, mode: str) -> None:
+        """Switches mode (exact name)."""
+        self._call("SetMode", pb.SetModeRequest(agent_id=self.agent_id, mode=mode))
+
+    def get_mode(self) -> str:
+        """The current mode."""
+        return self._call("GetMode", pb.GetModeRequest(agent_id=self.agent_id)).mode
+
+    def get_all_modes(self) -> list[str]:
+        """All mode names."""
+        return list(self._call("GetAllModes",
+                               pb.GetAllModesRequest(agent_id=self.agent_id)).mode_names)
+
+    def best_trajectory(self) -> BestTrajectory | None:
+        """The plan's trajectory (None before the first plan)."""
+        r = self._call("GetBestTrajectory", pb.GetBestTrajectoryRequest(agent_id=self.agent_id))
+        if r.steps == 0:
+            return None
+        return BestTrajectory(array(r.times), array(r.states), array(r.actions), array(r.costs),
+                              array(r.traces), r.total_return)
+
+    def set_mocap(self, poses: Mapping[str, tuple[Sequence[float] | None,
+                                                   Sequence[float] | None]]) -> State:
+        """Sets mocap body poses by name: ``{body: (pos or None, quat or None)}``."""
+        mocap = {n: pb.Pose(pos=list(pos or []), quat=list(quat or []))
+                 for n, (pos, quat) in poses.items()}
+        response = self._call("Update", pb.UpdateRequest(agent_id=self.agent_id, mocap=mocap))
+        return _state(response.state)
+
+    def update(self, *, state: State | None = None, cost_weights=None, parameters=None,
+               mode: str | None = None, mocap=None) -> State:
+        """Applies state, weights, parameters, mode and mocap poses together, or nothing."""
+        request = pb.UpdateRequest(agent_id=self.agent_id, cost_weights=dict(cost_weights or {}))
+        if state is not None:
+            request.state.CopyFrom(state_message(state))
+        for n, v in (parameters or {}).items():
+            request.parameters[n].CopyFrom(parameter_message(v))
+        if mode is not None:
+            request.mode = mode
+        for n, (pos, quat) in (mocap or {}).items():
+            request.mocap[n].CopyFrom(pb.Pose(pos=list(pos or []), quat=list(quat or [])))
+        return _state(self._call("Update", request).state)
+
+    # -- planner control ------------------------------------------------------------------------
+
+    def set_planner(self, name: str, **settings: float | Sequence[float]) -> None:
+        """Switches planner, with settings by full numeric name."""
+        values = {k: tuple(np.atleast_1d(np.asarray(v, dtype=float))) for k, v in settings.items()}
+        self._call("SetPlanner", pb.SetPlannerRequest(
+            agent_id=self.agent_id, planner=name, settings=settings_message(values)))
+
+    def get_planner_settings(self) -> dict:
+        """``{"planner": name, "horizon_steps": T, "settings": {name: values}}``."""
+        r = self._call("GetPlannerSettings",
+                       pb.GetPlannerSettingsRequest(agent_id=self.agent_id))
+        return {"planner": r.planner, "horizon_steps": r.horizon_steps,
+                "settings": {n: tuple(v.values) for n, v in r.settings.items()}}
+
+    def start_planning(self) -> None:
+        """Plans continuously on the server from the latest state."""
+        self._call("StartPlanning", pb.StartPlanningRequest(agent_id=self.agent_id))
+
+    def stop_planning(self) -> None:
+        """Stops background planning."""
+        self._call("StopPlanning", pb.StopPlanningRequest(agent_id=self.agent_id))
+
+    def planner_stats(self) -> PlannerStats:
+        """Statistics of the last iteration, and the background planning rate."""
+        return _stats(self._call("GetPlannerStats",
+                                 pb.GetPlannerStatsRequest(agent_id=self.agent_id)).stats)

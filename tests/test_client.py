@@ -1,0 +1,109 @@
+"""The Python client against a real server on loopback."""
+
+from __future__ import annotations
+
+import grpc
+import numpy as np
+import pytest
+
+from recede.client import Agent, AgentError
+from recede.server.serve import create_server
+
+
+@pytest.fixture(scope="module")
+def address():
+    server = create_server("127.0.0.1", 0)
+    yield f"127.0.0.1:{server.port}"
+    server.stop(grace=None)
+
+
+def test_mjpc_style_session(address):
+    with Agent("cartpole", server_address=address, seed=2) as agent:
+        assert agent.get_all_modes() == ["default_mode"]
+        state = agent.set_state(qpos=[0.0, 0.5], qvel=[1.0, 1.0])
+        np.testing.assert_array_equal(state.qpos, [0.0, 0.5])
+        values = agent.get_cost_term_values()  # Control is 0: no action applied yet
+        assert all(abs(values[n]) > 1e-4 for n in ("Vertical", "Centered", "Velocity"))
+        agent.set_task_parameter("Goal", 0.5)
+        assert agent.get_task_parameters() == {"Goal": 0.5}
+        agent.set_cost_weights({"Vertical": 1, "Centered": 1, "Velocity": 1, "Control": 1})
+        assert agent.get_cost_weights() == {"Vertical": 1, "Centered": 1, "Velocity": 1,
+                                            "Control": 1}
+        stats = agent.planner_step(iterations=2)
+        assert stats.iterations == 2
+        action = agent.get_action()
+        assert action.shape == (1,)
+        traj = agent.best_trajectory()
+        assert traj.states.shape == (agent.description.model.horizon_steps, 4)
+        # Averaging never changes the state.
+        before = agent.get_state()
+        agent.get_action(averaging_duration=0.05)
+        after = agent.get_state()
+        np.testing.assert_array_equal(before.qpos, after.qpos)
+        assert after.time == before.time
+        stepped = agent.step(steps=3)
+        assert stepped.time == pytest.approx(0.006)
+        total = agent.get_total_cost()
+        assert total == pytest.approx(sum(agent.get_cost_term_values().values()))
+
+
+def test_zero_weights_give_zero_action(address):
+    # MJPC's acceptance case: only the control cost left, one planner step: the action is 0.
+    with Agent("cartpole", server_address=address) as agent:
+        agent.set_cost_weights({"Vertical": 0, "Centered": 0, "Velocity": 0, "Control": 1},
+                               reset_to_defaults=True)
+        agent.planner_step()
+        np.testing.assert_array_equal(agent.get_action(), [0.0])
+
+
+def test_second_client_sees_the_same_agent(address):
+    with Agent("cartpole", server_address=address) as first:
+        with Agent(server_address=address, agent_id=first.agent_id) as second:
+            second.set_task_parameter("Goal", 1.25)
+            assert first.get_task_parameters()["Goal"] == 1.25
+            second.set_state(qpos=[0.3, 0.2])
+        # The attached client does not close the agent.
+        np.testing.assert_array_equal(first.get_state().qpos, [0.3, 0.2])
+
+
+def test_mocap_and_planner_control(address):
+    with Agent("particle", server_address=address) as agent:
+        state = agent.set_mocap({"goal": ([0.1, 0.2, 0.01], [1, 1, 1, 1])})
+        np.testing.assert_array_equal(state.mocap_pos[0], [0.1, 0.2, 0.01])
+        np.testing.assert_array_equal(state.mocap_quat[0], [0.5, 0.5, 0.5, 0.5])
+        agent.set_planner("ilqg", ilqg_num_rollouts=3)
+        settings = agent.get_planner_settings()
+        assert settings["planner"] == "ilqg" and settings["settings"]["ilqg_num_rollouts"] == (3.0,)
+        agent.start_planning()
+        try:
+            for _ in range(500):
+                if agent.planner_stats().iterations >= 2:
+                    break
+            assert agent.planner_stats().iterations >= 2
+        finally:
+            agent.stop_planning()
+
+
+def test_errors_are_agent_errors(address):
+    with Agent("cartpole", server_address=address) as agent:
+        with pytest.raises(AgentError) as e:
+            agent.set_state(qpos=[1, 2, 3])
+        assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT and "qpos" in e.value.details
+        with pytest.raises(AgentError) as e:
+            agent.set_mode("Run")
+        assert e.value.code == grpc.StatusCode.NOT_FOUND
+    with pytest.raises(AgentError) as e:
+        Agent("nosuchtask", server_address=address)
+    assert e.value.code == grpc.StatusCode.NOT_FOUND
+    with pytest.raises(AgentError) as e:
+        Agent(server_address=address, agent_id="missing-7")
+    assert e.value.code == grpc.StatusCode.NOT_FOUND
+
+
+def test_private_server_subprocess():
+    with Agent("particle") as agent:
+        assert agent.server_address.startswith("127.0.0.1:")
+        agent.planner_step()
+        assert agent.get_action().shape == (2,)
+        process = agent._process
+    assert process.poll() is not None  # stopped on close
