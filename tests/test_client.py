@@ -20,8 +20,8 @@ def address():
 def test_mjpc_style_session(address):
     with Agent("cartpole", server_address=address, seed=2) as agent:
         assert agent.get_all_modes() == ["default_mode"]
-        state = agent.set_state(qpos=[0.0, 0.5], qvel=[1.0, 1.0])
-        np.testing.assert_array_equal(state.qpos, [0.0, 0.5])
+        state = agent.set_state(qpos=[0.2, 0.5], qvel=[1.0, 1.0])
+        np.testing.assert_array_equal(state.qpos, [0.2, 0.5])
         values = agent.get_cost_term_values()  # Control is 0: no action applied yet
         assert all(abs(values[n]) > 1e-4 for n in ("Vertical", "Centered", "Velocity"))
         agent.set_task_parameter("Goal", 0.5)
