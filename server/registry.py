@@ -15,7 +15,7 @@ from pathlib import Path
 
 from recede.server.errors import NotFoundError
 from recede.server.planners import settings_by_prefix
-from recede.server.spec import TaskSpecError, load_mjcf, parse_task_spec
+from recede.server.spec import TaskSpecError, load_mjb, load_mjcf, parse_task_spec
 from recede.server.task import Task
 
 TASK_FILE = "task.xml"
@@ -55,17 +55,21 @@ class TaskDefinition:
             )
         return classes[0]
 
-    def load(self, xml: str | None = None) -> Task:
+    def load(self, xml: str | None = None, mjb: bytes | None = None) -> Task:
         """Compiles the task's model, parses its specification and builds the task.
 
         Args:
             xml: a replacement task MJCF as a string (defaults to the shipped file).
+            mjb: a replacement compiled model (exclusive with ``xml``).
 
         Raises:
             TaskSpecError: the MJCF is malformed or breaks the task specification.
             NotFoundError: the model lacks a name the residual uses.
         """
-        spec, model = load_mjcf(path=self.xml_path) if xml is None else load_mjcf(xml=xml)
+        if mjb is not None:
+            spec, model = load_mjb(mjb)
+        else:
+            spec, model = load_mjcf(path=self.xml_path) if xml is None else load_mjcf(xml=xml)
         task_spec = parse_task_spec(spec, model, settings_by_prefix())
         return self.task_class()(model, task_spec)
 

@@ -132,17 +132,15 @@ class AgentService(agent_pb2_grpc.AgentServicer):
     def CreateAgent(self, request, context):
         definition = task_definition(request.task_id)
         which = request.model.WhichOneof("source") if request.HasField("model") else None
-        if which == "mjb":
-            raise NotImplementedError(
-                "model.mjb: compiled models are not accepted yet; send model.xml")
-        if which == "xml":
-            check_model_xml(request.model.xml)
-            try:
-                task = definition.load(xml=request.model.xml)
-            except NotFoundError as e:  # the client's model lacks what the residual needs
-                raise InvalidArgumentError(f"model.xml: {e}") from None
-        else:
+        if which is None:
             task = definition.load()
+        else:
+            if which == "xml":
+                check_model_xml(request.model.xml)
+            try:
+                task = definition.load(**{which: getattr(request.model, which)})
+            except NotFoundError as e:  # the client's model lacks what the residual needs
+                raise InvalidArgumentError(f"model.{which}: {e}") from None
         with self._lock:
             if len(self._agents) >= self.max_agents:
                 raise ResourceExhaustedError(

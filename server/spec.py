@@ -329,6 +329,67 @@ def parse_task_spec(
     )
 
 
+@dataclass(frozen=True)
+class _Element:
+    """An MjSpec-like view of one sensor, numeric or text of a compiled model."""
+
+    name: str
+    type: Any = None
+    dim: int = 0
+    userdata: tuple = ()
+    data: Any = None
+
+
+@dataclass(frozen=True)
+class ModelSpecView:
+    """What :func:`parse_task_spec` reads from an ``MjSpec``, recovered from a compiled model.
+
+    A compiled model pads every sensor's ``user`` data with zeros to the longest; the norm id says
+    how many values a cost term has, so the padding is dropped (a missing norm parameter then
+    reads as 0 and is reported as not positive).
+    """
+
+    sensors: tuple
+    numerics: tuple
+    texts: tuple
+
+    @classmethod
+    def of(cls, model: mujoco.MjModel) -> ModelSpecView:
+        name = lambda obj, i: mujoco.mj_id2name(model, obj, i) or ""  # noqa: E731
+        sensors = []
+        for i in range(model.nsensor):
+            user = tuple(float(v) for v in model.sensor_user[i])
+            if model.sensor_type[i] == mujoco.mjtSensor.mjSENS_USER and user:
+                norm = int(user[0])
+                if user[0] == norm and norm in NormType._value2member_map_:
+                    user = user[:4 + NORM_PARAMETER_COUNT[NormType(norm)]]
+            sensors.append(_Element(name(mujoco.mjtObj.mjOBJ_SENSOR, i),
+                                    type=mujoco.mjtSensor(model.sensor_type[i]),
+                                    dim=int(model.sensor_dim[i]), userdata=user))
+        numerics = tuple(
+            _Element(name(mujoco.mjtObj.mjOBJ_NUMERIC, i), data=model.numeric_data[
+                model.numeric_adr[i]:model.numeric_adr[i] + model.numeric_size[i]].tolist())
+            for i in range(model.nnumeric))
+        texts = tuple(
+            _Element(name(mujoco.mjtObj.mjOBJ_TEXT, i), data=bytes(model.text_data[
+                model.text_adr[i]:model.text_adr[i] + model.text_size[i] - 1]).decode())
+            for i in range(model.ntext))
+        return cls(tuple(sensors), numerics, texts)
+
+
+def load_mjb(data: bytes) -> tuple[ModelSpecView, mujoco.MjModel]:
+    """Loads a compiled model from bytes (through a virtual file: nothing touches the disk).
+
+    Raises:
+        TaskSpecError: the bytes are not a model of this MuJoCo version.
+    """
+    try:
+        model = mujoco.MjModel.from_binary_path("model.mjb", {"model.mjb": bytes(data)})
+    except Exception as e:  # MuJoCo raises ValueError or its own errors
+        raise TaskSpecError(f"mjb does not load: {e}") from None
+    return ModelSpecView.of(model), model
+
+
 def load_mjcf(path: str | None = None, xml: str | None = None) -> tuple[mujoco.MjSpec, Any]:
     """Loads and compiles MJCF from a file path or an XML string.
 

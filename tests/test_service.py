@@ -245,3 +245,82 @@ def test_generated_code_matches_the_proto(tmp_path):
     installed = Path(recede.v1.__file__).parent
     for name in ("agent_pb2.py", "agent_pb2_grpc.py"):
         assert (tmp_path / "recede/v1" / name).read_text() == (installed / name).read_text(), name
+
+
+def test_concurrent_clients_see_no_torn_state(stub):
+    # Writers set states whose entries are all equal and weights that are all equal; readers
+    # must only ever see such states and weight sets, while a planner thread keeps iterating.
+    import threading
+    import time as _time
+
+    agent = stub.CreateAgent(pb.CreateAgentRequest(task_id="cartpole"), timeout=TIMEOUT).agent_id
+    errors, stop = [], threading.Event()
+
+    def run(body):
+        def loop():
+            i = 0
+            try:
+                while not stop.is_set():
+                    body(i)
+                    i += 1
+            except Exception as e:  # surfaced below
+                errors.append(e)
+        return threading.Thread(target=loop)
+
+    def write_state(i):
+        v = 0.001 * (i % 100)
+        stub.SetState(pb.SetStateRequest(agent_id=agent, state=pb.State(
+            qpos=[v, v], qvel=[v, v])), timeout=TIMEOUT)
+
+    def write_weights(i):
+        w = 1.0 + i % 7
+        stub.SetCostWeights(pb.SetCostWeightsRequest(agent_id=agent, cost_weights={
+            n: w for n in ("Vertical", "Centered", "Velocity", "Control")}), timeout=TIMEOUT)
+
+    def plan(i):
+        stub.PlannerStep(pb.PlannerStepRequest(agent_id=agent), timeout=TIMEOUT)
+
+    def read(i):
+        s = stub.GetState(pb.GetStateRequest(agent_id=agent), timeout=TIMEOUT).state
+        assert len(set(s.qpos) | set(s.qvel)) == 1, s
+        weights = stub.GetCostValuesAndWeights(
+            pb.GetCostValuesAndWeightsRequest(agent_id=agent), timeout=TIMEOUT).values_weights
+        assert len({v.weight for v in weights.values()}) == 1
+        action = stub.GetAction(pb.GetActionRequest(agent_id=agent), timeout=TIMEOUT).action
+        assert len(action) == 1 and np.isfinite(action[0])
+
+    stub.SetState(pb.SetStateRequest(agent_id=agent, state=pb.State(qpos=[0, 0], qvel=[0, 0])),
+                  timeout=TIMEOUT)
+    threads = [run(write_state), run(write_weights), run(plan), run(read), run(read)]
+    for t in threads:
+        t.start()
+    _time.sleep(2.0)  # a bounded soak: every thread loops until told to stop
+    stop.set()
+    for t in threads:
+        t.join(timeout=30)
+    stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent), timeout=TIMEOUT)
+    assert not errors, errors[:3]
+
+
+def test_create_agent_from_a_compiled_model(stub):
+    import mujoco
+
+    from recede.server.registry import task_definition
+
+    model = mujoco.MjModel.from_xml_path(str(task_definition("cartpole").xml_path))
+    model.actuator_gear[0, 0] = 12.0  # the client's own variant
+    buffer = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    created = stub.CreateAgent(pb.CreateAgentRequest(
+        task_id="cartpole", model=pb.Model(mjb=buffer.tobytes())), timeout=TIMEOUT)
+    try:
+        assert [t.name for t in created.cost_terms] == ["Vertical", "Centered", "Velocity",
+                                                        "Control"]
+        assert [list(t.params) for t in created.cost_terms] == [[0.01], [0.1], [], []]
+        assert created.parameters[0].name == "Goal"
+        stub.PlannerStep(pb.PlannerStepRequest(agent_id=created.agent_id), timeout=TIMEOUT)
+    finally:
+        stub.CloseAgent(pb.CloseAgentRequest(agent_id=created.agent_id), timeout=TIMEOUT)
+    code, details = _code(stub.CreateAgent, pb.CreateAgentRequest(
+        task_id="cartpole", model=pb.Model(mjb=b"not a model")))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "mjb does not load" in details
