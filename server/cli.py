@@ -44,8 +44,10 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from recede.server.agent import Agent
-    from recede.server.demo import ProgressBar, format_report, plot, run_closed_loop
+    from recede.server.demo import ProgressBar, run_closed_loop
 
+    if args.server:
+        return _demo_remote(args)
     agent = Agent(args.task, planner=args.planner, settings=_parse_set(args.set), seed=args.seed)
     with agent:
         duration = args.duration if args.duration is not None else agent.task.demo_duration
@@ -59,6 +61,41 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         result = run_closed_loop(
             agent, duration, args.iterations, progress=ProgressBar(label=f"{agent.task.name} ")
         )
+    return _report(args, result)
+
+
+def _demo_remote(args: argparse.Namespace) -> int:
+    from recede.client import Agent as RemoteAgent
+    from recede.client import AgentError
+    from recede.client.loop import RemotePlant
+    from recede.server.demo import ProgressBar, run_closed_loop
+    from recede.server.registry import load_task
+
+    task = load_task(args.task)
+    try:
+        client = RemoteAgent(task.name, server_address=args.server, planner=args.planner,
+                             settings=_parse_set(args.set), seed=args.seed)
+    except AgentError as e:
+        print(f"recede: {e}", file=sys.stderr)
+        return 2
+    with client:
+        plant = RemotePlant(client, task, background=args.background, realtime=args.realtime)
+        try:
+            duration = args.duration if args.duration is not None else task.demo_duration
+            mode = "background planning" if args.background else (
+                f"{args.iterations} planner iteration(s) per control step")
+            print(f"recede demo: {task.name} on {args.server} ({plant.planner.name}, {mode}) "
+                  f"for {duration:g} s", file=sys.stderr)
+            result = run_closed_loop(plant, duration, args.iterations,
+                                     progress=ProgressBar(label=f"{task.name} "))
+        finally:
+            plant.close()
+    return _report(args, result)
+
+
+def _report(args: argparse.Namespace, result) -> int:
+    from recede.server.demo import format_report, plot
+
     print(format_report(result))
     if args.json:
         with open(args.json, "w") as f:
@@ -107,6 +144,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a setting, e.g. --set sampling_trajectories=32 (repeatable)")
     p.add_argument("--json", metavar="FILE", help="also write the summary as JSON")
     p.add_argument("--plot", metavar="FILE", help="also write a PNG of costs and controls")
+    p.add_argument("--server", metavar="ADDRESS",
+                   help="plan on a running 'recede serve' at HOST:PORT; the plant runs locally")
+    p.add_argument("--background", action="store_true",
+                   help="with --server: let the server plan continuously instead of per step")
+    p.add_argument("--realtime", action="store_true",
+                   help="with --server: pace the plant to wall-clock time")
     p.set_defaults(run=_cmd_demo)
 
     p = sub.add_parser(

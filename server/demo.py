@@ -103,7 +103,8 @@ def run_closed_loop(
     """Runs the agent's task in closed loop from its current state.
 
     Args:
-        agent: the agent (its plant state is advanced).
+        agent: the agent (its plant state is advanced), or a local plant under a remote agent
+            (:class:`recede.client.loop.RemotePlant`).
         duration: simulated seconds.
         iterations_per_step: planner iterations per control step.
         progress: called as ``progress(fraction_done, current_cost)`` after each control step.
@@ -184,7 +185,8 @@ def run_closed_loop(
 class ProgressBar:
     """A one-line text progress bar on a terminal stream (silent when not a terminal)."""
 
-    def __init__(self, stream=sys.stderr, width: int = 30, label: str = ""):
+    def __init__(self, stream=None, width: int = 30, label: str = ""):
+        stream = sys.stderr if stream is None else stream  # the current stderr, not import's
         self.stream, self.width, self.label = stream, width, label
         self.enabled = hasattr(stream, "isatty") and stream.isatty()
         self._last = -1

@@ -107,3 +107,19 @@ def test_private_server_subprocess():
         assert agent.get_action().shape == (2,)
         process = agent._process
     assert process.poll() is not None  # stopped on close
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_remote_closed_loop_demo(address, tmp_path, capsys, background):
+    # `recede demo --server`: the plant runs here, the server plans; the particle reaches its
+    # goal within 3 s either way (per-step planning, or the server planning in the background).
+    import json
+
+    from recede.server.cli import main
+
+    out = tmp_path / "remote.json"
+    argv = ["demo", "particle", "--server", address, "--duration", "3", "--json", str(out)]
+    code = main(argv + (["--background"] if background else []))
+    data = json.loads(out.read_text())
+    assert code == 0 and data["success"], data
+    assert "on 127.0.0.1" in capsys.readouterr().err
