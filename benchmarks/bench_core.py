@@ -19,7 +19,9 @@ What it measures, in one run:
    derivatives, backward pass and rollouts, against a bare loop of ``mjd_transitionFD`` calls
    over the same knots on the same number of threads. Targets: derivatives within 1.2x of the
    bare calls; the backward pass under 10 % of the iteration.
-3. Closed-loop demos. ``recede demo`` on every registered task with its defaults: the real-time
+3. The agent server (``bench_server.py``): loopback latency idle and while planning, PlannerStep
+   over gRPC against in process, and resident memory with 0, 1 and 20 agents.
+4. Closed-loop demos. ``recede demo`` on every registered task with its defaults: the real-time
    factor (sim time / wall time), the mean cost and whether the task's success criterion held.
 """
 
@@ -36,6 +38,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+import bench_server
 from recede.server.agent import Agent
 from recede.server.demo import run_closed_loop
 from recede.server.planners import settings_by_prefix
@@ -432,6 +435,7 @@ def _markdown(results: dict) -> str:
         )
     lines += [
         "",
+        *bench_server.markdown(results["server"]),
         "## Closed-loop demos (`recede demo TASK`, defaults, seed 0)",
         "",
         "| task | planner | sim time (s) | wall time (s) | real-time factor | mean cost | success |",
@@ -481,6 +485,8 @@ def main() -> int:
         print(f"  {name}: iteration {r['iteration_ms']:.1f} ms, derivatives/bare "
               f"{r['derivatives_vs_raw']:.2f}, backward {100 * r['backward_share']:.0f} %",
               file=sys.stderr)
+    print("server", file=sys.stderr)
+    results["server"] = bench_server.bench_server(quick=args.quick)
     print("demos", file=sys.stderr)
     results["demos"] = bench_demos()
 

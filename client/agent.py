@@ -95,10 +95,14 @@ def _state(message: pb.State) -> State:
     )
 
 
-def start_server(timeout: float = DEFAULT_TIMEOUT) -> tuple[subprocess.Popen, str]:
-    """Starts ``recede serve`` on a free loopback port; returns the process and its address."""
+def start_server(*args: str) -> tuple[subprocess.Popen, str]:
+    """Starts ``recede serve`` on a free loopback port; returns the process and its address.
+
+    Args:
+        *args: more ``recede serve`` options, e.g. ``"--max-agents", "32"``.
+    """
     proc = subprocess.Popen(
-        [sys.executable, "-m", "recede.server.cli", "serve", "--port", "0"],
+        [sys.executable, "-m", "recede.server.cli", "serve", "--port", "0", *args],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     line = proc.stdout.readline()
@@ -140,7 +144,7 @@ class Agent(contextlib.AbstractContextManager):
         self.timeout = timeout
         self._process = None
         if server_address is None:
-            self._process, server_address = start_server(timeout)
+            self._process, server_address = start_server()
         self.server_address = server_address
         self._channel = grpc.insecure_channel(server_address)
         try:

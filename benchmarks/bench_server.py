@@ -1,0 +1,124 @@
+"""Agent-server benchmark: loopback latency, PlannerStep overhead and memory (run by bench_core).
+
+1. ``SetState`` + ``GetAction`` round trips on loopback against a ``recede serve`` subprocess,
+   idle and while the agent plans in the background; p50 and p99. Targets: p50 <= 0.3 ms and
+   p99 <= 2 ms idle, p99 <= 5 ms while planning.
+2. ``PlannerStep`` over gRPC against the same iteration in process (same task and settings).
+   Target: at most 1 ms of overhead.
+3. The server's resident memory idle, with 1 and with 20 cartpole agents. Targets: at most
+   200 MB idle and 5 MB per small agent.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from recede.client import Agent as RemoteAgent
+from recede.client import start_server
+from recede.server.agent import Agent
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _round_trips(agent: RemoteAgent, n: int) -> np.ndarray:
+    qpos, qvel = np.array([0.0, 3.0]), np.zeros(2)
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        agent.set_state(qpos=qpos, qvel=qvel)
+        agent.get_action()
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+def bench_server(quick: bool = False) -> dict:
+    """Runs the three measurements against a fresh server subprocess."""
+    n = 300 if quick else 2000
+    process, address = start_server("--max-agents", "32")
+    try:
+        time.sleep(0.5)  # let the interpreter settle before reading its memory
+        idle_mb = _rss_mb(process.pid)
+        results: dict = {"address": address, "idle_rss_mb": idle_mb}
+        with RemoteAgent("cartpole", server_address=address) as agent:
+            agent.planner_step()
+            one_mb = _rss_mb(process.pid)
+            _round_trips(agent, 50)  # warm up
+            idle = _round_trips(agent, n)
+            agent.start_planning()
+            time.sleep(0.2)
+            busy = _round_trips(agent, n)
+            rate = agent.planner_stats().iterations_per_second
+            agent.stop_planning()
+            remote = []
+            for _ in range(n // 10):
+                t0 = time.perf_counter()
+                agent.planner_step()
+                remote.append(time.perf_counter() - t0)
+            others = [RemoteAgent("cartpole", server_address=address) for _ in range(19)]
+            for other in others:
+                other.planner_step()
+            twenty_mb = _rss_mb(process.pid)
+            for other in others:
+                other.close()
+        with Agent("cartpole") as local:
+            local.planner_step()
+            local_times = []
+            for _ in range(n // 10):
+                t0 = time.perf_counter()
+                local.planner_step()
+                local_times.append(time.perf_counter() - t0)
+    finally:
+        process.terminate()
+        process.wait(timeout=10)
+    ms = 1e3
+    results.update({
+        "round_trip_idle_p50_ms": ms * float(np.percentile(idle, 50)),
+        "round_trip_idle_p99_ms": ms * float(np.percentile(idle, 99)),
+        "round_trip_planning_p50_ms": ms * float(np.percentile(busy, 50)),
+        "round_trip_planning_p99_ms": ms * float(np.percentile(busy, 99)),
+        "background_iterations_per_second": rate,
+        "planner_step_remote_ms": ms * float(np.median(remote)),
+        "planner_step_local_ms": ms * float(np.median(local_times)),
+        "planner_step_overhead_ms": ms * float(np.median(remote) - np.median(local_times)),
+        "rss_one_agent_mb": one_mb,
+        "rss_twenty_agents_mb": twenty_mb,
+        "rss_per_agent_mb": (twenty_mb - one_mb) / 19.0,
+        "round_trips": n,
+    })
+    return results
+
+
+def markdown(r: dict) -> list[str]:
+    """The report's section."""
+    return [
+        "## Agent server on loopback (`recede serve` subprocess, cartpole)",
+        "",
+        "Targets: round trip p50 <= 0.3 ms and p99 <= 2 ms idle, p99 <= 5 ms while planning; "
+        "PlannerStep overhead <= 1 ms; <= 200 MB idle and <= 5 MB per small agent.",
+        "",
+        "| measure | value |",
+        "|---|---|",
+        f"| SetState + GetAction, idle: p50 / p99 (ms) | {r['round_trip_idle_p50_ms']:.3f} / "
+        f"{r['round_trip_idle_p99_ms']:.3f} |",
+        f"| SetState + GetAction, background planning: p50 / p99 (ms) | "
+        f"{r['round_trip_planning_p50_ms']:.3f} / {r['round_trip_planning_p99_ms']:.3f} |",
+        f"| background planning rate (iterations/s) | {r['background_iterations_per_second']:.0f}"
+        " |",
+        f"| PlannerStep over gRPC / in process (ms) | {r['planner_step_remote_ms']:.3f} / "
+        f"{r['planner_step_local_ms']:.3f} (overhead {r['planner_step_overhead_ms']:.3f}) |",
+        f"| resident memory: idle / 1 agent / 20 agents (MB) | {r['idle_rss_mb']:.0f} / "
+        f"{r['rss_one_agent_mb']:.0f} / {r['rss_twenty_agents_mb']:.0f} "
+        f"({r['rss_per_agent_mb']:.1f} per agent) |",
+        "",
+        f"{r['round_trips']} round trips per case; each agent runs one iteration before "
+        "memory is read.",
+        "",
+    ]
