@@ -324,3 +324,20 @@ def test_create_agent_from_a_compiled_model(stub):
     code, details = _code(stub.CreateAgent, pb.CreateAgentRequest(
         task_id="cartpole", model=pb.Model(mjb=b"not a model")))
     assert code == grpc.StatusCode.INVALID_ARGUMENT and "mjb does not load" in details
+
+
+def test_node_client_example(server):
+    # examples/node/cartpole.js with the standard Node gRPC packages (.ci/run installs them).
+    import json
+    import shutil
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "node"
+    if shutil.which("node") is None or not (example / "node_modules").is_dir():
+        pytest.skip("Node.js or examples/node/node_modules missing (npm ci in examples/node)")
+    out = subprocess.run(["node", str(example / "cartpole.js"), f"127.0.0.1:{server.port}"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["iterations"] == 5 and len(result["action"]) == 1
+    assert -1.0 <= result["action"][0] <= 1.0
