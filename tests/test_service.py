@@ -341,3 +341,28 @@ def test_node_client_example(server):
     result = json.loads(out.stdout)
     assert result["iterations"] == 5 and len(result["action"]) == 1
     assert -1.0 <= result["action"][0] <= 1.0
+
+
+def test_update_applies_everything_or_nothing(stub):
+    created = stub.CreateAgent(pb.CreateAgentRequest(task_id="particle"), timeout=TIMEOUT)
+    agent = created.agent_id
+    try:
+        state = stub.Update(pb.UpdateRequest(
+            agent_id=agent, state=pb.State(qpos=[0.0, 0.1]), cost_weights={"Control": 0.5},
+            parameters={"Goal tolerance": pb.TaskParameterValue(numeric=0.03)},
+            mode="default_mode", mocap={"goal": pb.Pose(pos=[0.1, 0.1, 0.01])}),
+            timeout=TIMEOUT).state
+        assert list(state.qpos) == [0.0, 0.1] and list(state.mocap_pos) == [0.1, 0.1, 0.01]
+        costs = stub.GetCostValuesAndWeights(pb.GetCostValuesAndWeightsRequest(agent_id=agent),
+                                             timeout=TIMEOUT)
+        assert costs.values_weights["Control"].weight == 0.5
+        code, details = _code(stub.Update, pb.UpdateRequest(
+            agent_id=agent, state=pb.State(qpos=[0.2, 0.2]), cost_weights={"Control": 9.0},
+            mocap={"nobody": pb.Pose(pos=[0, 0, 0])}))
+        assert code == grpc.StatusCode.NOT_FOUND and "goal" in details
+        after = stub.GetState(pb.GetStateRequest(agent_id=agent), timeout=TIMEOUT).state
+        assert list(after.qpos) == [0.0, 0.1]  # nothing applied
+        modes = stub.GetAllModes(pb.GetAllModesRequest(agent_id=agent), timeout=TIMEOUT)
+        assert list(modes.mode_names) == ["default_mode"]
+    finally:
+        stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent), timeout=TIMEOUT)
