@@ -19,6 +19,7 @@ import numpy as np
 from recede.client import Agent as RemoteAgent
 from recede.client import start_server
 from recede.server.agent import Agent
+from recede.v1 import agent_pb2 as pb
 
 
 def _rss_mb(pid: int) -> float:
@@ -52,6 +53,12 @@ def bench_server(quick: bool = False) -> dict:
             one_mb = _rss_mb(process.pid)
             _round_trips(agent, 50)  # warm up
             idle = _round_trips(agent, n)
+            empty = np.empty(n)  # the floor: one RPC that does nothing (no agent, no numpy)
+            request = pb.ListAgentsRequest()
+            for i in range(n):
+                t0 = time.perf_counter()
+                agent._stub.ListAgents(request, timeout=30)
+                empty[i] = time.perf_counter() - t0
             agent.start_planning()
             time.sleep(0.2)
             busy = _round_trips(agent, n)
@@ -80,6 +87,8 @@ def bench_server(quick: bool = False) -> dict:
         process.wait(timeout=10)
     ms = 1e3
     results.update({
+        "empty_rpc_p50_ms": ms * float(np.percentile(empty, 50)),
+        "empty_rpc_p99_ms": ms * float(np.percentile(empty, 99)),
         "round_trip_idle_p50_ms": ms * float(np.percentile(idle, 50)),
         "round_trip_idle_p99_ms": ms * float(np.percentile(idle, 99)),
         "round_trip_planning_p50_ms": ms * float(np.percentile(busy, 50)),
@@ -106,6 +115,8 @@ def markdown(r: dict) -> list[str]:
         "",
         "| measure | value |",
         "|---|---|",
+        f"| one empty RPC (ListAgents, the transport's floor): p50 / p99 (ms) | "
+        f"{r['empty_rpc_p50_ms']:.3f} / {r['empty_rpc_p99_ms']:.3f} |",
         f"| SetState + GetAction, idle: p50 / p99 (ms) | {r['round_trip_idle_p50_ms']:.3f} / "
         f"{r['round_trip_idle_p99_ms']:.3f} |",
         f"| SetState + GetAction, background planning: p50 / p99 (ms) | "
