@@ -41,21 +41,6 @@ def test_node_gradient_is_exact():
     np.testing.assert_allclose(grad, fd, atol=_GRAD_TOL * np.abs(fd).max())
 
 
-def test_gradient_reaches_the_goal_from_rest():
-    # MJPC's acceptance case: from rest, within about a centimetre of the goal in tens of
-    # iterations. Here 50 iterations, one per 0.04 s of plant time (4 plant steps), 2 s in all;
-    # both planners settle within 2 mm over the last 10 (seen when this test was written).
-    agent = Agent(make_task(point_xml()), planner="gradient")
-    goal = agent.state.mocap_pos[0, :2]
-    distances = []
-    for _ in range(50):
-        agent.planner_step()
-        for _ in range(4):
-            agent.step()
-        distances.append(np.linalg.norm(agent.state.qpos - goal))
-    assert max(distances[-10:]) < 0.01
-
-
 def test_gradient_converges_at_a_fixed_state():
     agent = Agent(make_task(point_xml()), planner="gradient")
     returns = [agent.planner_step().best_return for _ in range(20)]

@@ -54,21 +54,6 @@ def test_feedback_policy_action_formula():
     assert np.linalg.norm(ref_q[:4]) == pytest.approx(1.0)
 
 
-def test_ilqg_reaches_the_goal_from_rest():
-    # MJPC's acceptance case: from rest, within about a centimetre of the goal in tens of
-    # iterations. Here 50 iterations, one per 0.04 s of plant time (4 plant steps), 2 s in all;
-    # both planners settle within 2 mm over the last 10 (seen when this test was written).
-    agent = Agent(make_task(point_xml()), planner="ilqg")
-    goal = agent.state.mocap_pos[0, :2]
-    distances = []
-    for _ in range(50):
-        agent.planner_step()
-        for _ in range(4):
-            agent.step()
-        distances.append(np.linalg.norm(agent.state.qpos - goal))
-    assert max(distances[-10:]) < 0.01
-
-
 def test_ilqg_converges_at_a_fixed_state():
     # At a fixed state iLQG's return never rises and settles within 15 iterations, below what
     # 200 iterations of predictive sampling with 64 candidates reach on the same problem.

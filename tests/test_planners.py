@@ -143,3 +143,19 @@ def test_planner_lookup():
         planner_class(3)
     with pytest.raises(NotFoundError, match="planner 'mppi' not found; available: sampling, gradient, ilqg"):
         planner_class("mppi")
+
+
+@pytest.mark.parametrize("planner", ["gradient", "ilqg"])
+def test_derivative_planners_reach_the_goal_from_rest(planner):
+    # MJPC's acceptance case: from rest, within about a centimetre of the goal in tens of
+    # iterations. Here 50 iterations, one per 0.04 s of plant time (4 plant steps), 2 s in all;
+    # both planners settle within 2 mm over the last 10 (seen when this test was written).
+    agent = Agent(make_task(point_xml()), planner=planner)
+    goal = agent.state.mocap_pos[0, :2]
+    distances = []
+    for _ in range(50):
+        agent.planner_step()
+        for _ in range(4):
+            agent.step()
+        distances.append(np.linalg.norm(agent.state.qpos - goal))
+    assert max(distances[-10:]) < 0.01
