@@ -48,6 +48,8 @@ from recede.server.state import State
 from recede.server.task import Rollout, Task
 
 HOME_KEYFRAME = "home"
+# CPUs background planning leaves to request handling (see start_planning).
+BACKGROUND_RESERVED_CPUS = 1
 # Upper bound on physics steps one averaged GetAction may simulate.
 _MAX_AVERAGING_STEPS = 100_000
 
@@ -212,8 +214,16 @@ class Agent:
         return self._background is not None
 
     def start_planning(self) -> None:
-        """Plans continuously in a background thread from the latest state (idempotent)."""
+        """Plans continuously in a background thread from the latest state (idempotent).
+
+        While it plans, its rollouts leave one CPU free (on machines with more than one), so
+        requests to read actions and write states are answered promptly. On the project's
+        2-core machine (cartpole, BENCHMARKS.md) this moved a SetState + GetAction round trip
+        over gRPC from p50 3.0-4.4 / p99 11-14 ms to p50 1.7-2.1 / p99 8.6-9.5 ms, for 25-35 %
+        fewer iterations per second.
+        """
         if self._background is None:
+            self.planner.problem.engine.reserve_cpus(BACKGROUND_RESERVED_CPUS)
             self._background = _BackgroundPlanner(self)
 
     def stop_planning(self) -> None:
@@ -221,6 +231,7 @@ class Agent:
         background, self._background = self._background, None
         if background is not None:
             background.stop()
+            self.planner.problem.engine.reserve_cpus(0)
 
     @property
     def iterations_per_second(self) -> float:

@@ -113,6 +113,16 @@ class RolloutEngine:
         self._act = offsets[int(_S.mjSTATE_ACT)]
         self.nstate = mujoco.mj_stateSize(model, FULLPHYSICS)
 
+    def reserve_cpus(self, count: int) -> None:
+        """Leaves ``count`` CPUs to other work: rollouts use at most ``ncpu - count`` threads.
+
+        Execution choices are redone at the next batch of each shape. ``0`` lifts the reserve.
+        """
+        limit = max(1, available_cpus() - max(count, 0))
+        if limit != self._ncpu:
+            self._ncpu = limit
+            self._executions.clear()
+
     @property
     def executions(self) -> dict[tuple[int, int], Execution]:
         """The execution chosen for each ``(B, T)`` seen so far."""

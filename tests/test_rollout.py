@@ -181,3 +181,20 @@ def test_closed_loop_matches_mj_step_with_feedback():
             np.testing.assert_array_equal(rollout.ctrl[b, k], u)
             mujoco.mj_step(model, data)
             np.testing.assert_array_equal(rollout.sensordata[b, k], data.sensordata)
+
+
+def test_reserving_cpus_limits_threads_and_keeps_results():
+    model = mujoco.MjModel.from_xml_string(PENDULUM_XML)
+    start = _start(model)
+    actions = np.random.default_rng(6).uniform(-1, 1, size=(6, 10, model.nu))
+    engine = RolloutEngine(model)
+    before, _ = engine.rollout(start, actions)
+    first = before.qpos.copy()
+    engine.reserve_cpus(1)
+    after, _ = engine.rollout(start, actions)
+    np.testing.assert_array_equal(after.qpos, first)
+    from recede.server.rollout import available_cpus
+
+    assert engine.executions[(6, 10)].threads <= max(1, available_cpus() - 1)
+    engine.reserve_cpus(0)
+    assert engine.executions == {}  # re-chosen at the next batch
