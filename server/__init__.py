@@ -1,8 +1,8 @@
 """recede's planning engine: tasks, costs, rollouts, planners and the in-process agent.
 
-The engine knows nothing about networking; the gRPC server and the Zenoh publisher adapt
-:class:`Agent`. Start with :class:`Agent` (one task, planner and plant state) and, to add a task,
-:class:`Task`.
+The engine knows nothing about networking: the gRPC adapter (``service``, ``serve``, ``wire``)
+sits on top of :class:`Agent` and nothing below imports it. Start with :class:`Agent` (one task,
+planner and plant state) and, to add a task, :class:`Task`.
 """
 
 from recede.server.agent import Agent
