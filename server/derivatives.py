@@ -124,6 +124,12 @@ class DerivativeEngine:
         self._perturb = DofPerturbation(model)
         self.nx = 2 * model.nv + model.na
 
+    @classmethod
+    def for_planner(cls, task: Task, model: mujoco.MjModel, settings) -> DerivativeEngine:
+        """An engine from a planner's ``fd_epsilon``, ``fd_centered`` and ``derivative_skip``."""
+        return cls(task, model, epsilon=settings.fd_epsilon, centered=settings.fd_centered,
+                   skip=settings.derivative_skip)
+
     def close(self) -> None:
         """Stops the worker threads."""
         if self._workers is not None:

@@ -105,6 +105,41 @@ def node_times(start: float, duration: float, count: int, kind: Interpolation | 
     return start + np.arange(count) * max(duration / divisor, 1e-5)
 
 
+class KnotSchedule:
+    """The fixed map from a plan's spline nodes to the actions at a trajectory's knots.
+
+    Nodes and knots keep their offsets from the start time, so the interpolation matrix is the
+    same every iteration: built once per planner.
+
+    Args:
+        duration: time the knots span, ``(T - 1) * dt`` (s).
+        steps: knots ``T``.
+        dt: knot spacing (s).
+        count: spline nodes ``S``.
+        kind: the interpolation.
+        lower, upper: ``(nu,)`` action bounds.
+    """
+
+    def __init__(self, duration: float, steps: int, dt: float, count: int,
+                 kind: Interpolation | int, lower: np.ndarray, upper: np.ndarray):
+        self.kind = Interpolation(kind)
+        self.node_offsets = node_times(0.0, duration, count, self.kind)
+        self.matrix = interpolation_matrix(self.node_offsets, np.arange(steps - 1) * dt,
+                                           self.kind)  # (T-1, S)
+        self.steps, self.lower, self.upper = steps, lower, upper
+
+    def actions(self, values: np.ndarray) -> np.ndarray:
+        """``(B, T, nu)`` clamped knot actions of node values ``(B, S, nu)``; the terminal knot
+        repeats the last action (as MJPC)."""
+        out = np.empty((values.shape[0], self.steps, values.shape[2]))
+        head = out[:, :-1]
+        np.matmul(self.matrix, values, out=head)
+        np.maximum(head, self.lower, out=head)
+        np.minimum(head, self.upper, out=head)
+        out[:, -1] = out[:, -2]
+        return out
+
+
 class SplinePolicy:
     """An open-loop plan: a time spline of actions, clamped to the control range. Immutable.
 

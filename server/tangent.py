@@ -109,17 +109,3 @@ class DofPerturbation:
             ref = qpos_ref[..., a:a + 4] * np.array([1.0, -1.0, -1.0, -1.0])  # conjugate
             out[..., dofs] = _quat_log(_quat_mul(ref, qpos[..., a:a + 4]))
         return out
-
-
-def state_difference(
-    model: mujoco.MjModel, qpos_ref: np.ndarray, qvel_ref: np.ndarray, act_ref: np.ndarray,
-    qpos: np.ndarray, qvel: np.ndarray, act: np.ndarray,
-) -> np.ndarray:
-    """``x - x_ref`` in the tangent space: ``(nv + nv + na,)``.
-
-    Positions are differenced on the configuration manifold (``mj_differentiatePos``), so free
-    and ball joints give angular differences, not quaternion differences.
-    """
-    dq = np.empty(model.nv)
-    mujoco.mj_differentiatePos(model, dq, 1.0, qpos_ref, qpos)
-    return np.concatenate([dq, qvel - qvel_ref, act - act_ref])

@@ -17,7 +17,7 @@ from recede.server.errors import InvalidArgumentError
 from recede.server.parameters import CostConfig
 from recede.server.rollout import RolloutEngine
 from recede.server.state import State
-from recede.server.tangent import DofPerturbation, state_difference
+from recede.server.tangent import DofPerturbation
 from recede.server.task import Rollout, Task
 
 # An arm on a ball joint, a hinge and a slide (quaternions in qpos), with a site the residual
@@ -197,9 +197,8 @@ def test_dof_perturbation_matches_mj_integratePos(arm):
         vel[k] = 1.0
         mujoco.mj_integratePos(model, expected, vel, 0.03)
         np.testing.assert_allclose(got[k], expected, atol=1e-14, err_msg=f"dof {k}")
-        diff = state_difference(model, start.qpos, start.qvel, start.act, got[k], start.qvel,
-                                start.act)
-        np.testing.assert_allclose(diff[:model.nv], 0.03 * vel, atol=1e-12)
+        diff = DofPerturbation(model).difference(start.qpos, got[k])
+        np.testing.assert_allclose(diff, 0.03 * vel, atol=1e-12)
 
 
 def test_skipped_knots_are_interpolated(arm):

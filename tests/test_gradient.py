@@ -24,13 +24,13 @@ def test_node_gradient_is_exact():
     theta = rng.uniform(-0.5, 0.5, size=(planner.settings.spline_points, 2))
 
     def returns(values):
-        rollout, failed = p.engine.rollout(start, planner._actions(values))
+        rollout, failed = p.engine.rollout(start, planner.knots.actions(values))
         r = p.task.residuals(rollout, config.params)
         return evaluate(p.task.spec.terms, config.weights, config.risk, r, failed).returns
 
-    rollout, _ = p.engine.rollout(start, planner._actions(theta[None]))
+    rollout, _ = p.engine.rollout(start, planner.knots.actions(theta[None]))
     d = planner.derivatives.compute(rollout.row(0), config)
-    grad = planner._knot_matrix.T @ return_gradient(d)[0]
+    grad = planner.knots.matrix.T @ return_gradient(d)[0]
     step = 1e-5
     batch = np.repeat(theta[None], 2 * theta.size, axis=0)
     for k in range(theta.size):

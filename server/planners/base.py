@@ -130,6 +130,13 @@ class IterationStats:
     phases: Mapping[str, float] = field(default_factory=dict)
 
 
+def line_search_steps(n: int, smallest: float) -> np.ndarray:
+    """``n`` step sizes: ``n - 1`` log-spaced from 1 down to ``smallest``, then 0 (the nominal)."""
+    if n == 1:
+        return np.array([1.0])
+    return np.append(np.logspace(0.0, np.log10(smallest), n - 1), 0.0)
+
+
 def trajectory_of(
     rollout: Rollout, b: int, evaluation: Evaluation, traces: Sequence[TraceSensor]
 ) -> Trajectory:

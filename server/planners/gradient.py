@@ -30,10 +30,11 @@ from recede.server.planners.base import (
     IterationStats,
     Planner,
     PlanningProblem,
+    line_search_steps,
     trajectory_of,
 )
 from recede.server.settings import setting
-from recede.server.spline import Interpolation, SplinePolicy, interpolation_matrix, node_times
+from recede.server.spline import KnotSchedule, SplinePolicy
 from recede.server.state import State
 
 
@@ -67,16 +68,11 @@ class GradientPlanner(Planner):
     def __init__(self, problem: PlanningProblem, settings: GradientSettings,
                  rng: np.random.Generator):
         super().__init__(problem, settings, rng)
-        self.derivatives = DerivativeEngine(
-            problem.task, problem.model, epsilon=settings.fd_epsilon,
-            centered=settings.fd_centered, skip=settings.derivative_skip)
-        kind = Interpolation(settings.representation)
-        self._node_offsets = node_times(0.0, problem.duration, settings.spline_points, kind)
-        knots = np.arange(problem.horizon_steps - 1) * problem.timestep
-        self._knot_matrix = interpolation_matrix(self._node_offsets, knots, kind)  # (T-1, S)
-        n = settings.trajectories
-        self._steps = np.append(np.logspace(0.0, math.log10(settings.min_linesearch_step), n - 1),
-                                0.0)
+        self.derivatives = DerivativeEngine.for_planner(problem.task, problem.model, settings)
+        self.knots = KnotSchedule(problem.duration, problem.horizon_steps, problem.timestep,
+                                  settings.spline_points, settings.representation,
+                                  problem.ctrl_lower, problem.ctrl_upper)
+        self._steps = line_search_steps(settings.trajectories, settings.min_linesearch_step)
         self.reset()
 
     def reset(self, initial_action: np.ndarray | None = None) -> None:
@@ -88,15 +84,6 @@ class GradientPlanner(Planner):
         super().close()
         self.derivatives.close()
 
-    def _actions(self, values: np.ndarray) -> np.ndarray:
-        """``(B, T, nu)`` knot actions of node values ``(B, S, nu)``; the last repeats."""
-        p = self.problem
-        out = np.empty((values.shape[0], p.horizon_steps, p.model.nu))
-        np.matmul(self._knot_matrix, values, out=out[:, :-1])
-        np.clip(out[:, :-1], p.ctrl_lower, p.ctrl_upper, out=out[:, :-1])
-        out[:, -1] = out[:, -2]
-        return out
-
     def optimize(self, start: State, config: CostConfig) -> IterationStats:
         t_begin = _time.perf_counter()
         p, s = self.problem, self.settings
@@ -106,9 +93,9 @@ class GradientPlanner(Planner):
 
         # 1. Nominal: the plan resampled at the current time, rolled out.
         t0 = _time.perf_counter()
-        nodes = start.time + self._node_offsets
+        nodes = start.time + self.knots.node_offsets
         theta = self._policy.actions(nodes)  # (S, nu)
-        rollout, failed = p.engine.rollout(start, self._actions(theta[None]))
+        rollout, failed = p.engine.rollout(start, self.knots.actions(theta[None]))
         ev = evaluate(terms, config.weights, config.risk, p.task.residuals(rollout, config.params),
                       failed)
         nominal_return = float(ev.returns[0])
@@ -122,7 +109,7 @@ class GradientPlanner(Planner):
         t0 = _time.perf_counter()
         d = self.derivatives.compute(traj, config)
         du, _ = return_gradient(d)
-        grad = self._knot_matrix.T @ du  # (S, nu)
+        grad = self.knots.matrix.T @ du  # (S, nu)
         phases["derivatives"] = _time.perf_counter() - t0
         phases["derivatives.transition"] = d.transition_seconds
         half_range = 0.5 * (hi - lo)
@@ -135,7 +122,7 @@ class GradientPlanner(Planner):
         # 3. Line search: every step size in one batch.
         t0 = _time.perf_counter()
         values = np.clip(theta[None] + self._steps[:, None, None] * direction[None], lo, hi)
-        trial, failed = p.engine.rollout(start, self._actions(values))
+        trial, failed = p.engine.rollout(start, self.knots.actions(values))
         ev = evaluate(terms, config.weights, config.risk, p.task.residuals(trial, config.params),
                       failed)
         winner = int(np.argmin(ev.returns))

@@ -33,6 +33,7 @@ from recede.server.planners.base import (
     IterationStats,
     Planner,
     PlanningProblem,
+    line_search_steps,
     trajectory_of,
 )
 from recede.server.riccati import Regularization, backward_pass
@@ -146,13 +147,6 @@ def feedback(tangent, u, ref_qpos, ref_qvel, ref_act, gain, qpos, qvel, act, sca
     return np.minimum(np.maximum(out, lower), upper)
 
 
-def _log_steps(n: int, smallest: float) -> np.ndarray:
-    """``n`` steps: ``n - 1`` log-spaced from 1 to ``smallest``, then 0."""
-    if n == 1:
-        return np.array([1.0])
-    return np.append(np.logspace(0.0, math.log10(smallest), n - 1), 0.0)
-
-
 class ILQGPlanner(Planner):
     """iLQG over direct (per-knot) actions with feedback."""
 
@@ -164,9 +158,7 @@ class ILQGPlanner(Planner):
 
     def __init__(self, problem: PlanningProblem, settings: ILQGSettings, rng: np.random.Generator):
         super().__init__(problem, settings, rng)
-        self.derivatives = DerivativeEngine(
-            problem.task, problem.model, epsilon=settings.fd_epsilon,
-            centered=settings.fd_centered, skip=settings.derivative_skip)
+        self.derivatives = DerivativeEngine.for_planner(problem.task, problem.model, settings)
         self._tangent = DofPerturbation(problem.model)
         self.reset()
 
@@ -202,7 +194,7 @@ class ILQGPlanner(Planner):
         t0 = _time.perf_counter()
         policy = self._policy
         if isinstance(policy, FeedbackPolicy):
-            scales = _log_steps(N, s.min_linesearch_step)
+            scales = line_search_steps(N, s.min_linesearch_step)
             plan = policy.schedule(start.time + np.arange(T) * dt)
             nominal, failed = p.engine.closed_loop(
                 start, N, T,
@@ -245,7 +237,7 @@ class ILQGPlanner(Planner):
 
         # 4. Line search over step sizes, closed loop around the nominal, in one batch.
         t0 = _time.perf_counter()
-        steps = _log_steps(N, s.min_linesearch_step)
+        steps = line_search_steps(N, s.min_linesearch_step)
         ref_q, ref_v, ref_a = traj.qpos[0], traj.qvel[0], traj.act[0]
         tangent = self._tangent
 

@@ -24,7 +24,7 @@ from recede.server.planners.base import (
     trajectory_of,
 )
 from recede.server.settings import setting
-from recede.server.spline import Interpolation, SplinePolicy, interpolation_matrix, node_times
+from recede.server.spline import Interpolation, KnotSchedule, SplinePolicy
 from recede.server.state import State
 
 # Probability that a candidate uses the second exploration value (MJPC's choice).
@@ -61,12 +61,9 @@ class SamplingPlanner(Planner):
 
     def __init__(self, problem: PlanningProblem, settings: SamplingSettings, rng: np.random.Generator):
         super().__init__(problem, settings, rng)
-        # Knots and nodes keep their offsets from the start time, so the matrix from node values
-        # to knot actions is the same every iteration: built once.
-        kind = Interpolation(settings.representation)
-        self._node_offsets = node_times(0.0, problem.duration, settings.spline_points, kind)
-        knots = np.arange(problem.horizon_steps - 1) * problem.timestep
-        self._knot_matrix = interpolation_matrix(self._node_offsets, knots, kind)  # (T-1, S)
+        self._knots = KnotSchedule(problem.duration, problem.horizon_steps, problem.timestep,
+                                   settings.spline_points, settings.representation,
+                                   problem.ctrl_lower, problem.ctrl_upper)
         self._noise_scale = np.full((settings.trajectories, 1, 1), settings.exploration[0]) * (
             0.5 * (problem.ctrl_upper - problem.ctrl_lower))
         self.reset()
@@ -104,23 +101,18 @@ class SamplingPlanner(Planner):
         t_begin = _time.perf_counter()
         p, s = self.problem, self.settings
         lo, hi = p.ctrl_lower, p.ctrl_upper
-        N, T = s.trajectories, p.horizon_steps
+        N = s.trajectories
         kind = Interpolation(s.representation)
 
         # 1. The nominal: the current plan resampled onto fresh nodes from the start time.
-        nodes = start.time + self._node_offsets
+        nodes = start.time + self._knots.node_offsets
         nominal = self._policy.actions(nodes)  # (S, nu), clamped
 
         # 2. Candidates: nominal plus noise relative to half the control range.
         values = self.sample_candidates(nominal)
 
-        # 3. Actions at the knots; the terminal knot repeats the last action (as MJPC).
-        actions = np.empty((N, T, p.model.nu))
-        head = actions[:, :-1]
-        np.matmul(self._knot_matrix, values, out=head)
-        np.maximum(head, lo, out=head)
-        np.minimum(head, hi, out=head)
-        actions[:, -1] = actions[:, -2]
+        # 3. Actions at the knots (the terminal knot repeats the last action, as MJPC).
+        actions = self._knots.actions(values)
 
         # 4. Roll out, score, pick the best; failed rollouts score inf.
         t_roll = _time.perf_counter()
