@@ -98,18 +98,27 @@ def _state(message: pb.State) -> State:
 def start_server(*args: str) -> tuple[subprocess.Popen, str]:
     """Starts ``recede serve`` on a free loopback port; returns the process and its address.
 
+    Its Zenoh peer listens on a free loopback port too (``GetServerInfo`` says which), unless
+    ``args`` choose otherwise.
+
     Args:
-        *args: more ``recede serve`` options, e.g. ``"--max-agents", "32"``.
+        *args: more ``recede serve`` options, e.g. ``"--max-agents", "32"`` or ``"--no-zenoh"``.
     """
+    if not any(a.startswith(("--no-zenoh", "--zenoh-port", "--zenoh-config")) for a in args):
+        args = ("--zenoh-port", "0", *args)
     proc = subprocess.Popen(
         [sys.executable, "-m", "recede.server.cli", "serve", "--port", "0", *args],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-    line = proc.stdout.readline()
-    if not line.startswith("recede listening on "):
-        proc.kill()
-        raise RuntimeError(f"recede serve did not start: {line}{proc.stderr.read()}")
-    return proc, line.split("recede listening on ", 1)[1].strip()
+    seen = []
+    for line in proc.stdout:
+        if line.startswith("recede listening on "):
+            return proc, line.split("recede listening on ", 1)[1].strip()
+        seen.append(line)
+        if len(seen) > 20:
+            break
+    proc.kill()
+    raise RuntimeError(f"recede serve did not start: {''.join(seen)}{proc.stderr.read()}")
 
 
 class Agent(contextlib.AbstractContextManager):
@@ -174,6 +183,56 @@ class Agent(contextlib.AbstractContextManager):
             self.agent_id = agent_id
             self.description = None
             self.get_state()  # fails now, with NOT_FOUND, if there is no such agent
+
+    # -- streaming --------------------------------------------------------------------------------
+
+    def server_info(self) -> pb.GetServerInfoResponse:
+        """The server's version, id and Zenoh endpoints."""
+        return self._call("GetServerInfo", pb.GetServerInfoRequest())
+
+    @property
+    def stream_key(self) -> str:
+        """Zenoh key prefix ``recede/<server>/<agent>`` of this agent's streams ("" if none)."""
+        if self.description is not None:
+            return self.description.stream_key
+        agents = self._call("ListAgents", pb.ListAgentsRequest()).agents
+        return next((a.stream_key for a in agents if a.agent_id == self.agent_id), "")
+
+    def zenoh_endpoint(self) -> str:
+        """An endpoint of the server's Zenoh that this client can reach (its first listener).
+
+        Raises:
+            RuntimeError: the server does not stream, or listens nowhere (it then connects to
+                a router: pass that router's endpoint, or a Zenoh config, instead).
+        """
+        info = self.server_info()
+        if not info.streaming:
+            raise RuntimeError(f"the server at {self.server_address} does not stream (--no-zenoh)")
+        if not info.zenoh_listen:
+            raise RuntimeError(
+                f"the server at {self.server_address} listens on no Zenoh endpoint (it connects "
+                f"to {', '.join(info.zenoh_connect) or 'nothing'}); connect there instead")
+        endpoint = info.zenoh_listen[0]
+        host = self.server_address.rsplit(":", 1)[0]
+        for anywhere in ("0.0.0.0", "[::]"):  # a wildcard listener: reach it where gRPC is
+            endpoint = endpoint.replace(f"/{anywhere}:", f"/{host}:")
+        return endpoint
+
+    def open_streams(self, connect: str | None = None, config_file: str | None = None):
+        """A :class:`recede.client.stream.Streams` session on this agent's server.
+
+        Args:
+            connect: Zenoh endpoint (default: :meth:`zenoh_endpoint`).
+            config_file: a Zenoh JSON5 config instead.
+        """
+        from recede.client.stream import Streams
+
+        key = self.stream_key
+        if not key:
+            raise RuntimeError(f"agent {self.agent_id} is not streamed (server runs --no-zenoh)")
+        if connect is None and config_file is None:
+            connect = self.zenoh_endpoint()
+        return Streams(connect, config_file=config_file, server=key.split("/")[1])
 
     # -- plumbing -------------------------------------------------------------------------------
 

@@ -15,15 +15,20 @@ It mirrors MJPC's agent service:
 Thread safety: every method may be called from any thread. State and configuration changes are
 serialised by one lock; planner iterations by another, so actions and state stay readable while
 an iteration runs.
+
+Listeners (:class:`AgentListener`, e.g. the Zenoh publisher) hear of every state change and every
+planner iteration, in order, on the thread that caused it.
 """
 
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import threading
 import time
 from collections.abc import Mapping, Sequence
+from typing import Protocol
 
 import mujoco
 import numpy as np
@@ -46,6 +51,8 @@ from recede.server.settings import AgentSettings, SettingsError, parse_settings,
 from recede.server.spec import SelectionParameter
 from recede.server.state import State
 from recede.server.task import Rollout, Task
+
+log = logging.getLogger("recede.server")
 
 HOME_KEYFRAME = "home"
 # CPUs background planning leaves to request handling (see start_planning).
@@ -81,6 +88,21 @@ def _array(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
             f"{name}: values must be finite, got {a.ravel()[bad[0]]} at index {bad[0]}"
         )
     return a.reshape(shape)
+
+
+class AgentListener(Protocol):
+    """Hears of an agent's state changes and planner iterations (e.g. to stream them).
+
+    Both calls run on the thread that caused the event while the agent holds the matching lock,
+    so they arrive in order and see a consistent agent; they must return quickly and must not
+    change the agent. An exception is logged and does not reach the agent's caller.
+    """
+
+    def on_state(self, agent: Agent, state: State, sequence: int) -> None:
+        """After ``state`` became the agent's state (``sequence`` counts state changes)."""
+
+    def on_iteration(self, agent: Agent, stats: IterationStats) -> None:
+        """After a planner iteration published its policy (candidate traces are still valid)."""
 
 
 class Agent:
@@ -120,6 +142,8 @@ class Agent:
         self._plan_lock = threading.Lock()  # planner iterations
         self._stats: IterationStats | None = None
         self._background: _BackgroundPlanner | None = None
+        self._listeners: tuple[AgentListener, ...] = ()
+        self._sequence = 0  # state changes so far
         self.planner: Planner | None = None
         self._build_planner(planner, settings, planner_seed)
         self._config = self._defaults
@@ -206,6 +230,38 @@ class Agent:
         out["task_risk"] = (self._config.risk,)
         return out
 
+    # -- listeners ------------------------------------------------------------------------------
+
+    def add_listener(self, listener: AgentListener) -> None:
+        """Adds a listener of state changes and planner iterations."""
+        with self._plan_lock, self._lock:
+            self._listeners = self._listeners + (listener,)
+
+    def remove_listener(self, listener: AgentListener) -> None:
+        """Removes a listener (no error if absent); no call to it starts after this returns."""
+        with self._plan_lock, self._lock:
+            self._listeners = tuple(x for x in self._listeners if x is not listener)
+
+    @property
+    def sequence(self) -> int:
+        """How many state changes the agent has had (reset and every set, update and step)."""
+        return self._sequence
+
+    def _notify(self, method: str, *args: object) -> None:
+        for listener in self._listeners:
+            try:
+                getattr(listener, method)(self, *args)
+            except Exception:  # a listener's bug must not break planning or requests
+                log.exception("agent listener %s.%s failed", type(listener).__name__, method)
+
+    def _state_changed(self, state: State) -> State:
+        """Records a new state snapshot and tells the listeners (holding the state lock)."""
+        self._state = state
+        self._sequence += 1
+        if self._listeners:
+            self._notify("on_state", state, self._sequence)
+        return state
+
     # -- background planning ---------------------------------------------------------------------
 
     @property
@@ -255,7 +311,7 @@ class Agent:
             initial = self._data.ctrl.copy() if key >= 0 and self.model.nu else None
             self.planner.reset(initial)
             self._stats = None
-            self._state = State.from_data(self._data)
+            self._state_changed(State.from_data(self._data))
 
     def close(self) -> None:
         """Stops background planning and releases the planner's threads."""
@@ -341,8 +397,7 @@ class Agent:
     def _finish_state_change(self) -> State:
         mujoco.mj_forward(self.model, self._data)
         self._transition()
-        self._state = State.from_data(self._data)
-        return self._state
+        return self._state_changed(State.from_data(self._data))
 
     def update(
         self,
@@ -429,7 +484,9 @@ class Agent:
         with self._plan_lock:
             for _ in range(int(iterations)):
                 stats = self.planner.optimize(self._state, self._config)
-            self._stats = stats
+                self._stats = stats
+                if self._listeners:
+                    self._notify("on_iteration", stats)
             return stats
 
     @property
@@ -514,8 +571,7 @@ class Agent:
             state = State.from_data(d) if policy.uses_state else None
             d.ctrl[:] = policy.action(d.time, state)
             mujoco.mj_step(m, d)
-            self._state = State.from_data(d)
-            return self._state
+            return self._state_changed(State.from_data(d))
 
     def best_trajectory(self) -> Trajectory | None:
         """The latest plan's predicted trajectory (None before the first iteration)."""

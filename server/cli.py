@@ -48,6 +48,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     if args.server:
         return _demo_remote(args)
+    if args.zenoh is not None or args.zenoh_config:
+        print("recede: --zenoh and --zenoh-config need --server ADDRESS", file=sys.stderr)
+        return 2
     agent = Agent(args.task, planner=args.planner, settings=_parse_set(args.set), seed=args.seed)
     with agent:
         duration = args.duration if args.duration is not None else agent.task.demo_duration
@@ -65,6 +68,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _demo_remote(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from recede.client import Agent as RemoteAgent
     from recede.client import AgentError
     from recede.client.loop import RemotePlant
@@ -79,17 +84,37 @@ def _demo_remote(args: argparse.Namespace) -> int:
         print(f"recede: {e}", file=sys.stderr)
         return 2
     with client:
-        plant = RemotePlant(client, task, background=args.background, realtime=args.realtime)
+        streams = None
+        if args.zenoh is not None or args.zenoh_config:
+            from recede.client.bridge import ZenohPlant
+
+            streams = client.open_streams(connect=args.zenoh or None, config_file=args.zenoh_config)
+            try:
+                plant = ZenohPlant(client, task, streams, realtime=args.realtime)
+            except BaseException:
+                streams.close()
+                raise
+        else:
+            plant = RemotePlant(client, task, background=args.background, realtime=args.realtime)
         try:
             duration = args.duration if args.duration is not None else task.demo_duration
             mode = "background planning" if args.background else (
                 f"{args.iterations} planner iteration(s) per control step")
+            if streams is not None:
+                mode = f"background planning, states and actions over Zenoh ({plant.streams.server})"
             print(f"recede demo: {task.name} on {args.server} ({plant.planner.name}, {mode}) "
                   f"for {duration:g} s", file=sys.stderr)
             result = run_closed_loop(plant, duration, args.iterations,
                                      progress=ProgressBar(label=f"{task.name} "))
         finally:
             plant.close()
+            if streams is not None:
+                streams.close()
+        if streams is not None and plant.round_trips:
+            trips = np.asarray(plant.round_trips) * 1e3
+            print(f"zenoh state-in to action-out: p50 {np.percentile(trips, 50):.2f} ms, "
+                  f"p99 {np.percentile(trips, 99):.2f} ms over {len(trips)} steps",
+                  file=sys.stderr)
     return _report(args, result)
 
 
@@ -108,11 +133,49 @@ def _report(args: argparse.Namespace, result) -> int:
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     from recede.server.serve import serve
+    from recede.server.zenoh_config import free_loopback_port, load_config, loopback_config
 
     if args.workers < 1 or args.max_agents < 1:
         print("recede: --workers and --max-agents must be >= 1", file=sys.stderr)
         return 2
-    return serve(args.host, args.port, args.workers, args.max_agents)
+    if args.no_zenoh and args.zenoh_config:
+        print("recede: --no-zenoh and --zenoh-config exclude each other", file=sys.stderr)
+        return 2
+    if not 0 <= args.zenoh_port <= 65535:
+        print(f"recede: --zenoh-port must be in 0..65535, got {args.zenoh_port}", file=sys.stderr)
+        return 2
+    config = None
+    if args.zenoh_config:
+        config = load_config(args.zenoh_config)
+    elif not args.no_zenoh:
+        port = args.zenoh_port or free_loopback_port()
+        config = loopback_config(listen=[f"tcp/127.0.0.1:{port}"])
+    return serve(args.host, args.port, args.workers, args.max_agents, zenoh_config=config,
+                 server_id=args.server_id)
+
+
+def _cmd_health(args: argparse.Namespace) -> int:
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    with grpc.insecure_channel(args.address) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        try:
+            reply = stub.Check(health_pb2.HealthCheckRequest(service=args.service),
+                               timeout=args.timeout)
+        except grpc.RpcError as e:
+            print(f"recede health: {args.address}: {e.code().name}: {e.details()}",
+                  file=sys.stderr)
+            return 2
+    status = health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
+    print(f"{args.address} {args.service or '(server)'}: {status}")
+    return 0 if reply.status == health_pb2.HealthCheckResponse.SERVING else 1
+
+
+def _cmd_watch(args: argparse.Namespace) -> int:
+    from recede.client.watch import watch
+
+    return watch(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -150,6 +213,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --server: let the server plan continuously instead of per step")
     p.add_argument("--realtime", action="store_true",
                    help="with --server: pace the plant to wall-clock time")
+    p.add_argument("--zenoh", nargs="?", const="", default=None, metavar="ENDPOINT",
+                   help="with --server: exchange states and actions over Zenoh instead of gRPC "
+                   "(the server plans in the background); ENDPOINT defaults to the server's own")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="with --server: like --zenoh, with a Zenoh JSON5 config (e.g. client "
+                   "mode to a router)")
     p.set_defaults(run=_cmd_demo)
 
     p = sub.add_parser(
@@ -163,7 +232,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=50051, help="port (default 50051; 0 picks one)")
     p.add_argument("--workers", type=int, default=8, help="RPC worker threads (default 8)")
     p.add_argument("--max-agents", type=int, default=16, help="agents at once (default 16)")
+    z = p.add_argument_group(
+        "streaming", "Every agent's state, action, plan, traces, costs and stats are published "
+        "over Eclipse Zenoh under recede/SERVER_ID/AGENT_ID/... (see proto/recede/v1/stream.proto)."
+        " By default an embedded peer listens on tcp/127.0.0.1:ZENOH_PORT only, with multicast "
+        "scouting and gossip off.")
+    z.add_argument("--zenoh-port", type=int, default=7447,
+                   help="loopback port of the default Zenoh peer (default 7447; 0 picks a free one)")
+    z.add_argument("--zenoh-config", metavar="FILE",
+                   help="a Zenoh JSON5 config instead of the loopback default (e.g. client mode "
+                   "to a router)")
+    z.add_argument("--no-zenoh", action="store_true", help="turn streaming off")
+    z.add_argument("--server-id", help="SERVER_ID in stream keys (default: the host name)")
     p.set_defaults(run=_cmd_serve)
+
+    p = sub.add_parser(
+        "health",
+        help="check a server's gRPC health (exit 0 when serving)",
+        description="Call grpc.health.v1.Health/Check on ADDRESS. Exit 0 when SERVING, 1 when "
+        "not, 2 when unreachable. Docker's HEALTHCHECK uses it.",
+    )
+    p.add_argument("address", nargs="?", default="127.0.0.1:50051",
+                   help="HOST:PORT (default 127.0.0.1:50051)")
+    p.add_argument("--service", default="",
+                   help="service to check: '' (the server), recede.v1.Agent, or "
+                   "recede.v1.Agent/AGENT_ID")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds (default 5)")
+    p.set_defaults(run=_cmd_health)
+
+    p = sub.add_parser(
+        "watch",
+        help="show what agents stream over Zenoh (rates, cost, plan horizon)",
+        description="Subscribe to recede/SERVER/AGENT/... and show, per agent and stream, the "
+        "message rate and the latest values; agents appear and disappear with their liveliness "
+        "tokens. Refreshes once a second until Ctrl-C (or --duration).",
+    )
+    p.add_argument("--connect", metavar="ENDPOINT", default="tcp/127.0.0.1:7447",
+                   help="Zenoh endpoint of the server or a router (default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config instead")
+    p.add_argument("--server", default="*", help="server id (default: every server)")
+    p.add_argument("--agent", default="*", help="agent id (default: every agent)")
+    p.add_argument("--key", action="append", default=[], metavar="STREAM",
+                   help="streams to show, e.g. --key plan --key stats (default: all)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--interval", type=float, default=1.0, help="refresh period (default 1 s)")
+    p.set_defaults(run=_cmd_watch)
     return parser
 
 

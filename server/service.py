@@ -39,6 +39,15 @@ log = logging.getLogger("recede.server")
 _FILE_ATTRIBUTES = ("file", "meshdir", "texturedir", "assetdir")
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("recede")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        return "unknown"
+
+
 class ResourceExhaustedError(Exception):
     """The server holds as many agents as it may."""
 
@@ -95,17 +104,23 @@ class AgentService(agent_pb2_grpc.AgentServicer):
     Args:
         max_agents: agents the server may hold at once (RESOURCE_EXHAUSTED beyond).
         nthread: rollout threads per agent (None chooses by timing).
-        on_change: called with ``(agent_id, alive)`` when an agent is created or closed.
+        on_change: called with ``(agent_id, agent)`` when an agent is created and with
+            ``(agent_id, None)`` before it is closed; returns the agent's stream key (the Zenoh
+            key prefix of its streams, "" when nothing streams it).
+        server_info: what GetServerInfo answers.
     """
 
     def __init__(self, max_agents: int = 16, nthread: int | None = None,
-                 on_change: Callable[[str, bool], None] | None = None):
+                 on_change: Callable[[str, Agent | None], str] | None = None,
+                 server_info: pb.GetServerInfoResponse | None = None):
         self.max_agents = max_agents
         self._nthread = nthread
         self._agents: dict[str, Agent] = {}
+        self._stream_keys: dict[str, str] = {}
         self._lock = threading.Lock()
         self._ids = itertools.count(1)
-        self._on_change = on_change or (lambda agent_id, alive: None)
+        self._on_change = on_change or (lambda agent_id, agent: "")
+        self._server_info = server_info or pb.GetServerInfoResponse(version=_version())
 
     def agent(self, agent_id: str) -> Agent:
         """An agent by id.
@@ -122,8 +137,9 @@ class AgentService(agent_pb2_grpc.AgentServicer):
     def close(self) -> None:
         """Closes every agent."""
         with self._lock:
-            agents, self._agents = list(self._agents.values()), {}
-        for agent in agents:
+            agents, self._agents = list(self._agents.items()), {}
+        for agent_id, agent in agents:
+            self._on_change(agent_id, None)
             agent.close()
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -152,25 +168,40 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         with self._lock:
             agent_id = f"{task.name}-{next(self._ids)}"
             self._agents[agent_id] = agent
-        self._on_change(agent_id, True)
-        return wire.describe_agent(agent_id, agent)
+        try:
+            key = self._on_change(agent_id, agent)
+        except Exception:
+            with self._lock:
+                self._agents.pop(agent_id, None)
+            agent.close()
+            raise
+        with self._lock:
+            self._stream_keys[agent_id] = key
+        return wire.describe_agent(agent_id, agent, key)
 
     @_rpc
     def CloseAgent(self, request, context):
         agent = self.agent(request.agent_id)
         with self._lock:
-            self._agents.pop(request.agent_id, None)
+            if self._agents.pop(request.agent_id, None) is None:
+                raise NotFoundError("agent", request.agent_id, self._agents)
+            self._stream_keys.pop(request.agent_id, None)
+        self._on_change(request.agent_id, None)
         agent.close()
-        self._on_change(request.agent_id, False)
         return pb.CloseAgentResponse()
 
     @_rpc
     def ListAgents(self, request, context):
         with self._lock:
             items = list(self._agents.items())
+            keys = dict(self._stream_keys)
         return pb.ListAgentsResponse(agents=[
             pb.AgentInfo(agent_id=i, task_id=a.task.name, planner=a.planner.name,
-                         planning=a.planning) for i, a in items])
+                         planning=a.planning, stream_key=keys.get(i, "")) for i, a in items])
+
+    @_rpc
+    def GetServerInfo(self, request, context):
+        return self._server_info
 
     @_rpc
     def ListTasks(self, request, context):

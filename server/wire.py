@@ -15,6 +15,7 @@ from recede.server.planners import IterationStats, Trajectory
 from recede.server.spec import SelectionParameter
 from recede.server.state import State
 from recede.v1 import agent_pb2 as pb
+from recede.v1 import stream_pb2 as spb
 
 
 def tensor(a: np.ndarray) -> pb.Tensor:
@@ -108,7 +109,40 @@ def trajectory_message(traj: Trajectory | None) -> pb.GetBestTrajectoryResponse:
     )
 
 
-def describe_agent(agent_id: str, agent) -> pb.CreateAgentResponse:
+# -- streamed messages (stream.proto) -----------------------------------------------------------
+
+
+def action_sample(time: float, action: np.ndarray, sequence: int,
+                  iteration: int) -> spb.ActionSample:
+    """An ActionSample: the action for the state at ``time``."""
+    return spb.ActionSample(time=time, action=action.tolist(), sequence=sequence,
+                            iteration=iteration)
+
+
+def plan_message(traj: Trajectory, iteration: int) -> spb.Plan:
+    """A Plan message of the published trajectory."""
+    return spb.Plan(iteration=iteration, steps=len(traj.times), times=tensor(traj.times),
+                    states=tensor(traj.states), actions=tensor(traj.actions),
+                    total_return=traj.total_return)
+
+
+def traces_message(names: list[str], best: np.ndarray, candidates: np.ndarray,
+                   iteration: int) -> spb.Traces:
+    """A Traces message: ``best`` ``(T, ntrace, 3)``, ``candidates`` ``(K, T, ntrace, 3)``."""
+    return spb.Traces(iteration=iteration, names=names, best=tensor(best),
+                      candidates=tensor(candidates))
+
+
+def costs_message(terms: list[str], weights: np.ndarray, traj: Trajectory,
+                  iteration: int) -> spb.Costs:
+    """A Costs message of the published trajectory under the current weights."""
+    return spb.Costs(iteration=iteration, terms=terms, weights=weights.tolist(),
+                     term_values=tensor(traj.term_values), stage_costs=tensor(traj.costs),
+                     total_return=traj.total_return,
+                     total=float(np.dot(weights, traj.term_values[0])))
+
+
+def describe_agent(agent_id: str, agent, stream_key: str = "") -> pb.CreateAgentResponse:
     """What CreateAgent returns: dimensions, cost terms, parameters and modes."""
     import mujoco
 
@@ -144,4 +178,5 @@ def describe_agent(agent_id: str, agent) -> pb.CreateAgentResponse:
         ],
         parameters=parameters,
         modes=list(spec.modes),
+        stream_key=stream_key,
     )

@@ -212,9 +212,12 @@ def test_health_per_agent(server, stub, cartpole):
 
 
 def test_recede_serve_announces_and_stops_on_sigterm():
-    proc = subprocess.Popen([sys.executable, "-m", "recede.server.cli", "serve", "--port", "0"],
+    proc = subprocess.Popen([sys.executable, "-m", "recede.server.cli", "serve", "--port", "0",
+                             "--zenoh-port", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
+        line = proc.stdout.readline()
+        assert line.startswith("recede zenoh: peer, listening on tcp/127.0.0.1:")
         line = proc.stdout.readline()
         assert line.startswith("recede listening on 127.0.0.1:")
         port = int(line.rsplit(":", 1)[1])
@@ -239,12 +242,16 @@ def test_generated_code_matches_the_proto(tmp_path):
 
     root = Path(__file__).resolve().parents[1] / "proto"
     well_known = str(resources.files("grpc_tools") / "_proto")
-    assert protoc.main(["grpc_tools.protoc", f"-I{root}", f"-I{well_known}",
-                        f"--python_out={tmp_path}", f"--grpc_python_out={tmp_path}",
-                        "recede/v1/agent.proto"]) == 0
     installed = Path(recede.v1.__file__).parent
-    for name in ("agent_pb2.py", "agent_pb2_grpc.py"):
-        assert (tmp_path / "recede/v1" / name).read_text() == (installed / name).read_text(), name
+    protos = sorted(p.stem for p in (root / "recede/v1").glob("*.proto"))
+    assert protos == ["agent", "stream"]
+    for stem in protos:
+        assert protoc.main(["grpc_tools.protoc", f"-I{root}", f"-I{well_known}",
+                            f"--python_out={tmp_path}", f"--grpc_python_out={tmp_path}",
+                            f"recede/v1/{stem}.proto"]) == 0
+        for name in (f"{stem}_pb2.py", f"{stem}_pb2_grpc.py"):
+            assert (tmp_path / "recede/v1" / name).read_text() == (
+                installed / name).read_text(), name
 
 
 def test_concurrent_clients_see_no_torn_state(stub):

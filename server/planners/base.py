@@ -8,7 +8,8 @@ settings (a frozen dataclass parsed from the task's ``<prefix>_*`` numerics) and
 * ``reset(initial_action=None)``: forget the plan;
 * ``optimize(start, config) -> IterationStats``: one planning iteration from a start state under a
   cost snapshot, which publishes a new policy;
-* ``best_trajectory() -> Trajectory | None``: the plan's predicted trajectory.
+* ``best_trajectory() -> Trajectory | None``: the plan's predicted trajectory;
+* ``candidate_traces() -> array``: the trace-sensor paths of the last iteration's candidates.
 
 Policies are immutable: a new iteration publishes a new object, so reading an action never waits
 for an iteration and the previous policy stays exactly as it was.
@@ -137,12 +138,17 @@ def line_search_steps(n: int, smallest: float) -> np.ndarray:
     return np.append(np.logspace(0.0, np.log10(smallest), n - 1), 0.0)
 
 
+def trace_columns(traces: Sequence[TraceSensor]) -> list[int]:
+    """Sensordata columns of the trace sensors: x, y, z of each, in order."""
+    return [tr.adr + k for tr in traces for k in range(3)]
+
+
 def trajectory_of(
     rollout: Rollout, b: int, evaluation: Evaluation, traces: Sequence[TraceSensor]
 ) -> Trajectory:
     """Copies rollout ``b`` of a scored batch into a :class:`Trajectory`."""
     T = rollout.shape[1]
-    columns = [tr.adr + k for tr in traces for k in range(3)]
+    columns = trace_columns(traces)
     return Trajectory(
         times=rollout.time[b].copy(),
         states=np.concatenate([rollout.qpos[b], rollout.qvel[b], rollout.act[b]], axis=-1),
@@ -204,6 +210,23 @@ class Planner(abc.ABC):
         """The published plan's trajectory (None before the first successful iteration)."""
         return self._best
 
+    def candidate_traces(self) -> np.ndarray:
+        """Trace-sensor paths of the candidates the last iteration rolled out.
+
+        Valid until the next iteration starts (the rollout buffers are reused), so callers read
+        it between iterations (the agent's iteration listeners run there).
+
+        Returns:
+            ``(K, T, ntrace, 3)`` positions (m), a copy; ``K = 0`` before the first iteration.
+        """
+        traces = self.problem.task.spec.traces
+        T = self.problem.horizon_steps
+        rollout = self._candidates
+        if rollout is None:
+            return np.zeros((0, T, len(traces), 3))
+        K = rollout.shape[0]
+        return rollout.sensordata[:, :, trace_columns(traces)].reshape(K, T, len(traces), 3)
+
     def close(self) -> None:
         """Releases threads and buffers."""
         self.problem.engine.close()
@@ -214,12 +237,20 @@ class Planner(abc.ABC):
         """Starts over from ``policy``: no previous policy, no trajectory, no iterations."""
         self._policy = self._previous = policy
         self._best: Trajectory | None = None
+        self._candidates: Rollout | None = None
         self._iteration = 0
 
-    def _publish(self, policy: Policy, best: Trajectory) -> None:
-        """Publishes a new policy (one reference swap, so readers never see half of it)."""
+    def _publish(self, policy: Policy, best: Trajectory, candidates: Rollout) -> None:
+        """Publishes a new policy (one reference swap, so readers never see half of it).
+
+        Args:
+            policy: the new policy.
+            best: its trajectory.
+            candidates: the batch the iteration chose from (for :meth:`candidate_traces`).
+        """
         self._previous = self._policy
         self._best = best
+        self._candidates = candidates
         self._policy = policy
 
     def _stats(

@@ -132,6 +132,6 @@ class GradientPlanner(Planner):
             winner = len(self._steps) - 1  # the alpha = 0 candidate: the nominal itself
             best = float(ev.returns[winner])
         self._publish(SplinePolicy(nodes, values[winner], s.representation, lo, hi),
-                      trajectory_of(trial, winner, ev, p.task.spec.traces))
+                      trajectory_of(trial, winner, ev, p.task.spec.traces), trial)
         return self._stats(t_begin, best, nominal_return, winner, int(ev.failed.sum()),
                            1 + len(self._steps), phases["nominal"] + phases["linesearch"], phases)

@@ -271,7 +271,7 @@ class ILQGPlanner(Planner):
         self._publish(
             FeedbackPolicy(tangent, win.time[0], win.qpos[0], win.qvel[0], win.act[0],
                            win.ctrl[0, :-1], bp.K, s.representation, lo, hi),
-            trajectory_of(source, index, source_ev, p.task.spec.traces))
+            trajectory_of(source, index, source_ev, p.task.spec.traces), trial)
         phases["derivatives.transition"] = d.transition_seconds
         phases["derivatives.residual"] = d.residual_seconds
         phases["derivatives.cost"] = d.cost_seconds

@@ -125,7 +125,7 @@ class SamplingPlanner(Planner):
 
         if np.isfinite(ev.returns[winner]):
             self._publish(SplinePolicy(nodes, values[winner], kind, lo, hi),
-                          trajectory_of(rollout, winner, ev, p.task.spec.traces))
+                          trajectory_of(rollout, winner, ev, p.task.spec.traces), rollout)
         # else: every candidate failed; keep the current plan.
         best, nominal_return = float(ev.returns[winner]), float(ev.returns[0])
         return self._stats(t_begin, best, nominal_return, winner, nfailed, N, rollout_seconds,

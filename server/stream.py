@@ -1,0 +1,224 @@
+"""The Zenoh adapter: streams every agent's state, action, plan, traces, costs and stats.
+
+Thin by design, like the gRPC servicer: an :class:`AgentStreams` is an
+:class:`~recede.server.agent.AgentListener` on one agent. After each state change it publishes
+the state and the action for it; after each planner iteration the plan, traces, costs, stats and
+the action. Every payload is a ``recede.v1`` protobuf message (``stream.proto``) with the encoding
+``application/protobuf;<message name>``. A stream is serialised only while a subscriber matches
+it (a publisher's matching status is a sub-microsecond check), so unwatched streams cost nothing.
+
+States pushed on ``recede/<server>/<agent>/in/state`` are set like ``SetState``; a payload that
+does not decode, or whose arrays have the wrong size or non-finite values, is logged and reported
+on the agent's ``status`` key, and the agent keeps its last good state.
+
+Publishers use ``CongestionControl.DROP``: a slow subscriber loses samples (every stream is
+latest-value) but never stalls a planner.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+
+from recede.server import wire
+from recede.server.agent import Agent
+from recede.server.errors import RecedeError
+from recede.server.planners import IterationStats
+from recede.server.state import State
+from recede.server.zenoh_config import (
+    INPUT_STATE,
+    OUTPUT_STREAMS,
+    ROOT,
+    SessionSettings,
+    agent_key,
+    check_chunk,
+    open_session,
+    read_back,
+)
+from recede.v1 import agent_pb2 as pb
+from recede.v1 import stream_pb2 as spb
+
+log = logging.getLogger("recede.server")
+
+# Message type of each stream.
+STREAM_TYPES = {
+    "state": pb.State,
+    "action": spb.ActionSample,
+    "plan": spb.Plan,
+    "traces": spb.Traces,
+    "costs": spb.Costs,
+    "stats": pb.PlannerStats,
+    "status": spb.Status,
+    INPUT_STATE: pb.State,
+}
+
+
+def encoding_of(message_type) -> object:
+    """The Zenoh encoding of a message type: ``application/protobuf;recede.v1.<Name>``."""
+    import zenoh
+
+    return zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(message_type.DESCRIPTOR.full_name)
+
+
+class AgentStreams:
+    """One agent's publishers, its state input and its liveliness token.
+
+    Args:
+        session: an open Zenoh session.
+        key: the agent's key prefix ``recede/<server>/<agent>``.
+        agent: the agent to stream.
+    """
+
+    def __init__(self, session, key: str, agent: Agent):
+        import zenoh
+
+        self.key, self.agent = key, agent
+        spec = agent.task.spec
+        self._terms = list(spec.term_names)
+        self._trace_names = [t.name for t in spec.traces]
+        self._pub = {}
+        for name in OUTPUT_STREAMS:
+            fast = name in ("state", "action", "status")
+            self._pub[name] = session.declare_publisher(
+                f"{key}/{name}",
+                encoding=encoding_of(STREAM_TYPES[name]),
+                congestion_control=zenoh.CongestionControl.DROP,
+                # State and action carry the control loop: unbatched, ahead of the bulk streams.
+                priority=zenoh.Priority.INTERACTIVE_HIGH if fast else zenoh.Priority.DATA,
+                express=fast,
+            )
+        self.rejected = 0  # input payloads rejected so far
+        self._closed = False
+        self._input = session.declare_subscriber(f"{key}/{INPUT_STATE}", self._on_input)
+        self._token = session.liveliness().declare_token(key)
+        agent.add_listener(self)
+
+    def _watched(self, name: str) -> bool:
+        return self._pub[name].matching_status.matching
+
+    # -- AgentListener ----------------------------------------------------------------------------
+
+    def on_state(self, agent: Agent, state: State, sequence: int) -> None:
+        if self._watched("state"):
+            self._pub["state"].put(wire.state_message(state).SerializeToString())
+        if self._watched("action"):
+            self._put_action(state, sequence)
+
+    def on_iteration(self, agent: Agent, stats: IterationStats) -> None:
+        traj = agent.best_trajectory()
+        iteration = stats.iteration
+        if traj is not None:
+            if self._watched("plan"):
+                self._pub["plan"].put(wire.plan_message(traj, iteration).SerializeToString())
+            if self._watched("traces"):
+                message = wire.traces_message(self._trace_names, traj.traces,
+                                              agent.planner.candidate_traces(), iteration)
+                self._pub["traces"].put(message.SerializeToString())
+            if self._watched("costs"):
+                message = wire.costs_message(self._terms, agent.config.weights, traj, iteration)
+                self._pub["costs"].put(message.SerializeToString())
+        if self._watched("stats"):
+            message = wire.stats_message(stats, agent.iterations_per_second)
+            self._pub["stats"].put(message.SerializeToString())
+        if self._watched("action"):
+            self._put_action(agent.state, agent.sequence)
+
+    def _put_action(self, state: State, sequence: int) -> None:
+        action = self.agent.get_action()
+        stats = self.agent.stats
+        message = wire.action_sample(state.time, action, sequence,
+                                     stats.iteration if stats is not None else 0)
+        self._pub["action"].put(message.SerializeToString())
+
+    # -- input ------------------------------------------------------------------------------------
+
+    def _on_input(self, sample) -> None:
+        """A state pushed on ``in/state`` (runs on a Zenoh thread)."""
+        if self._closed:
+            return
+        try:
+            try:
+                message = pb.State.FromString(sample.payload.to_bytes())
+            except Exception as e:  # protobuf's DecodeError
+                raise RecedeError(f"payload is not a serialised recede.v1.State ({e})") from None
+            self.agent.set_state(**wire.state_fields(message))
+        except RecedeError as e:
+            self.rejected += 1
+            text = f"{self.key}/{INPUT_STATE}: rejected: {e}"
+            log.warning("%s", text)
+            self._pub["status"].put(spb.Status(level=spb.Status.ERROR, message=text,
+                                               key=f"{self.key}/{INPUT_STATE}").SerializeToString())
+        except Exception:  # a bug: keep serving
+            log.exception("%s/%s failed", self.key, INPUT_STATE)
+
+    def close(self) -> None:
+        """Stops streaming: removes the listener, undeclares everything (the token vanishes)."""
+        self._closed = True
+        self.agent.remove_listener(self)
+        self._input.undeclare()
+        for publisher in self._pub.values():
+            publisher.undeclare()
+        self._token.undeclare()
+
+
+@dataclass(frozen=True)
+class StreamInfo:
+    """Where a server streams: its id and the session's effective settings."""
+
+    server_id: str
+    settings: SessionSettings
+
+
+class StreamServer:
+    """The server's Zenoh side: one session, the server's token, streams per agent.
+
+    Args:
+        config: a ``zenoh.Config`` (see :mod:`recede.server.zenoh_config`).
+        server_id: the ``<server>`` chunk of every key.
+
+    Raises:
+        RuntimeError: the session cannot open (endpoint in use, bad config).
+        ValueError: ``server_id`` is not a valid key chunk.
+    """
+
+    def __init__(self, config, server_id: str):
+        self.server_id = check_chunk("server id", server_id)
+        self.info = StreamInfo(server_id, read_back(config))
+        self.session = open_session(config)
+        self._token = self.session.liveliness().declare_token(f"{ROOT}/{server_id}")
+        self._agents: dict[str, AgentStreams] = {}
+        self._lock = threading.Lock()
+
+    def key(self, agent_id: str) -> str:
+        """The key prefix of an agent's streams."""
+        return agent_key(self.server_id, agent_id)
+
+    def attach(self, agent_id: str, agent: Agent) -> str:
+        """Starts streaming an agent; returns its key prefix."""
+        key = self.key(check_chunk("agent id", agent_id))
+        streams = AgentStreams(self.session, key, agent)
+        with self._lock:
+            self._agents[agent_id] = streams
+        return key
+
+    def detach(self, agent_id: str) -> None:
+        """Stops streaming an agent (no error if it was not streamed)."""
+        with self._lock:
+            streams = self._agents.pop(agent_id, None)
+        if streams is not None:
+            streams.close()
+
+    def streams(self, agent_id: str) -> AgentStreams | None:
+        """An agent's streams, if attached."""
+        with self._lock:
+            return self._agents.get(agent_id)
+
+    def close(self) -> None:
+        """Detaches every agent, withdraws the server's token and closes the session."""
+        with self._lock:
+            ids = list(self._agents)
+        for agent_id in ids:
+            self.detach(agent_id)
+        self._token.undeclare()
+        self.session.close()
