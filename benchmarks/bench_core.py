@@ -21,6 +21,8 @@ What it measures, in one run:
    bare calls; the backward pass under 10 % of the iteration.
 3. The agent server (``bench_server.py``): loopback latency idle and while planning, PlannerStep
    over gRPC against in process, and resident memory with 0, 1 and 20 agents.
+   Streaming (``bench_stream.py``): Zenoh state-in/action-out against gRPC, and the planning
+   rate with and without a subscriber on every stream.
 4. Closed-loop demos. ``recede demo`` on every registered task with its defaults: the real-time
    factor (sim time / wall time), the mean cost and whether the task's success criterion held.
 """
@@ -39,6 +41,7 @@ import numpy as np
 from mujoco import rollout as mj_rollout
 
 import bench_server
+import bench_stream
 from recede.server.agent import Agent
 from recede.server.demo import run_closed_loop
 from recede.server.planners import settings_by_prefix
@@ -436,6 +439,7 @@ def _markdown(results: dict) -> str:
     lines += [
         "",
         *bench_server.markdown(results["server"]),
+        *bench_stream.markdown(results["stream"]),
         "## Closed-loop demos (`recede demo TASK`, defaults, seed 0)",
         "",
         "| task | planner | sim time (s) | wall time (s) | real-time factor | mean cost | success |",
@@ -487,6 +491,8 @@ def main() -> int:
               file=sys.stderr)
     print("server", file=sys.stderr)
     results["server"] = bench_server.bench_server(quick=args.quick)
+    print("streaming", file=sys.stderr)
+    results["stream"] = bench_stream.bench_stream(quick=args.quick)
     print("demos", file=sys.stderr)
     results["demos"] = bench_demos()
 

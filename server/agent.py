@@ -247,6 +247,11 @@ class Agent:
         """How many state changes the agent has had (reset and every set, update and step)."""
         return self._sequence
 
+    @property
+    def versioned_state(self) -> tuple[State, int]:
+        """The latest state and its :attr:`sequence`, read together."""
+        return self._versioned
+
     def _notify(self, method: str, *args: object) -> None:
         for listener in self._listeners:
             try:
@@ -258,6 +263,7 @@ class Agent:
         """Records a new state snapshot and tells the listeners (holding the state lock)."""
         self._state = state
         self._sequence += 1
+        self._versioned = (state, self._sequence)
         if self._listeners:
             self._notify("on_state", state, self._sequence)
         return state

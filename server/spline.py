@@ -12,6 +12,8 @@ differences, one-sided at the ends and the mean of the two neighbouring slopes i
 
 from __future__ import annotations
 
+import bisect
+
 import enum
 
 import numpy as np
@@ -172,6 +174,7 @@ class SplinePolicy:
         )
         for a in (self.times, self.values):
             a.flags.writeable = False
+        self._node_list = self.times.tolist()  # for bisect in the scalar path
 
     @classmethod
     def initial(
@@ -208,5 +211,27 @@ class SplinePolicy:
         return np.minimum(out, self.upper, out=out)
 
     def action(self, time: float, state: object = None) -> np.ndarray:
-        """``(nu,)`` the action at ``time`` (``state`` is ignored: the plan is open loop)."""
-        return self.actions(np.array([time]))[0]
+        """``(nu,)`` the action at ``time`` (``state`` is ignored: the plan is open loop).
+
+        The same arithmetic as :meth:`actions`, in scalars: this is every GetAction's path.
+        """
+        t, p = self._node_list, self.values
+        S = len(t)
+        if S < 2:
+            return self.actions(np.array([time]))[0]
+        i = bisect.bisect_right(t, time) - 1
+        if self.kind is Interpolation.ZERO:
+            out = p[min(max(i, 0), S - 1)].copy()
+        else:
+            i = min(max(i, 0), S - 2)
+            span = t[i + 1] - t[i]
+            s = min(max((time - t[i]) / span, 0.0), 1.0)
+            if self.kind is Interpolation.LINEAR:
+                out = (1.0 - s) * p[i] + s * p[i + 1]
+            else:
+                s2, s3 = s * s, s * s * s
+                m = self._slopes
+                out = ((2 * s3 - 3 * s2 + 1) * p[i] + (s3 - 2 * s2 + s) * span * m[i]
+                       + (-2 * s3 + 3 * s2) * p[i + 1] + (s3 - s2) * span * m[i + 1])
+        np.maximum(out, self.lower, out=out)
+        return np.minimum(out, self.upper, out=out)

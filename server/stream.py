@@ -61,6 +61,22 @@ def encoding_of(message_type) -> object:
     return zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(message_type.DESCRIPTOR.full_name)
 
 
+# Streams published after a planner iteration (by the publishing thread).
+_ITERATION_STREAMS = ("plan", "traces", "costs", "stats", "action")
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """What one iteration published, for the publishing thread."""
+
+    watched: set
+    stats: IterationStats
+    trajectory: object  # Trajectory | None (immutable)
+    candidates: object  # (K, T, ntrace, 3) copy, or None when traces are unwatched
+    weights: object
+    rate: float
+
+
 class AgentStreams:
     """One agent's publishers, its state input and its liveliness token.
 
@@ -90,6 +106,11 @@ class AgentStreams:
             )
         self.rejected = 0  # input payloads rejected so far
         self._closed = False
+        self._pending: _Snapshot | None = None
+        self._wake = threading.Condition()
+        self._thread = threading.Thread(target=self._publish_loop, name=f"recede-publish-{key}",
+                                        daemon=True)
+        self._thread.start()
         self._input = session.declare_subscriber(f"{key}/{INPUT_STATE}", self._on_input)
         self._token = session.liveliness().declare_token(key)
         agent.add_listener(self)
@@ -106,30 +127,53 @@ class AgentStreams:
             self._put_action(state, sequence)
 
     def on_iteration(self, agent: Agent, stats: IterationStats) -> None:
-        traj = agent.best_trajectory()
-        iteration = stats.iteration
+        # On the planning thread: only take a snapshot (the candidates' buffers are reused by
+        # the next iteration) and hand it to the publishing thread, which serialises and puts
+        # while the next iteration's rollouts run (they release the GIL).
+        watched = {name for name in _ITERATION_STREAMS if self._watched(name)}
+        if not watched:
+            return
+        candidates = agent.planner.candidate_traces() if "traces" in watched else None
+        snapshot = _Snapshot(watched, stats, agent.best_trajectory(), candidates,
+                             agent.config.weights, agent.iterations_per_second)
+        with self._wake:
+            self._pending = snapshot  # latest value: a slower publisher skips iterations
+            self._wake.notify()
+
+    def _publish_loop(self) -> None:
+        while True:
+            with self._wake:
+                while self._pending is None and not self._closed:
+                    self._wake.wait()
+                if self._closed:
+                    return
+                snapshot, self._pending = self._pending, None
+            try:
+                self._publish(snapshot)
+            except Exception:  # a bug: keep the server running
+                log.exception("%s: publishing failed", self.key)
+
+    def _publish(self, snap: _Snapshot) -> None:
+        traj, iteration, pub = snap.trajectory, snap.stats.iteration, self._pub
         if traj is not None:
-            if self._watched("plan"):
-                self._pub["plan"].put(wire.plan_message(traj, iteration).SerializeToString())
-            if self._watched("traces"):
-                message = wire.traces_message(self._trace_names, traj.traces,
-                                              agent.planner.candidate_traces(), iteration)
-                self._pub["traces"].put(message.SerializeToString())
-            if self._watched("costs"):
-                message = wire.costs_message(self._terms, agent.config.weights, traj, iteration)
-                self._pub["costs"].put(message.SerializeToString())
-        if self._watched("stats"):
-            message = wire.stats_message(stats, agent.iterations_per_second)
-            self._pub["stats"].put(message.SerializeToString())
-        if self._watched("action"):
-            self._put_action(agent.state, agent.sequence)
+            if "plan" in snap.watched:
+                pub["plan"].put(wire.plan_payload(traj, iteration))
+            if "traces" in snap.watched:
+                pub["traces"].put(wire.traces_payload(self._trace_names, traj.traces,
+                                                      snap.candidates, iteration))
+            if "costs" in snap.watched:
+                pub["costs"].put(wire.costs_payload(self._terms, snap.weights, traj, iteration))
+        if "stats" in snap.watched:
+            pub["stats"].put(wire.stats_message(snap.stats, snap.rate).SerializeToString())
+        if "action" in snap.watched:
+            # The new policy's action for the latest state.
+            self._put_action(*self.agent.versioned_state)
 
     def _put_action(self, state: State, sequence: int) -> None:
         action = self.agent.get_action()
         stats = self.agent.stats
-        message = wire.action_sample(state.time, action, sequence,
-                                     stats.iteration if stats is not None else 0)
-        self._pub["action"].put(message.SerializeToString())
+        self._pub["action"].put(wire.action_payload(
+            state.time, action, sequence, stats.iteration if stats is not None else 0))
 
     # -- input ------------------------------------------------------------------------------------
 
@@ -154,8 +198,11 @@ class AgentStreams:
 
     def close(self) -> None:
         """Stops streaming: removes the listener, undeclares everything (the token vanishes)."""
-        self._closed = True
         self.agent.remove_listener(self)
+        with self._wake:
+            self._closed = True
+            self._wake.notify()
+        self._thread.join()
         self._input.undeclare()
         for publisher in self._pub.values():
             publisher.undeclare()

@@ -110,36 +110,72 @@ def trajectory_message(traj: Trajectory | None) -> pb.GetBestTrajectoryResponse:
 
 
 # -- streamed messages (stream.proto) -----------------------------------------------------------
+#
+# Streams are serialised straight to bytes: a Tensor's packed ``repeated double`` is, on the wire,
+# its little-endian float64 bytes, so arrays are appended as encoded fields without building
+# Python lists (~25x faster for a few thousand numbers). Protobuf parsers accept fields in any
+# order, so the result decodes as the ordinary message (tests compare the two).
 
 
-def action_sample(time: float, action: np.ndarray, sequence: int,
-                  iteration: int) -> spb.ActionSample:
-    """An ActionSample: the action for the state at ``time``."""
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def tensor_bytes(a: np.ndarray) -> bytes:
+    """The serialised :class:`Tensor` of an array (as ``tensor(a).SerializeToString()``)."""
+    a = np.ascontiguousarray(a, dtype="<f8")
+    out = b""
+    if a.size:
+        raw = a.tobytes()
+        out += b"\x0a" + _varint(len(raw)) + raw
+    if a.ndim:
+        shape = b"".join(_varint(int(d)) for d in a.shape)
+        out += b"\x12" + _varint(len(shape)) + shape
+    return out
+
+
+def serialize(message, **tensors: np.ndarray) -> bytes:
+    """``message`` serialised, with Tensor fields set from arrays by name, fast."""
+    fields = message.DESCRIPTOR.fields_by_name
+    parts = [message.SerializeToString()]
+    for name, a in tensors.items():
+        body = tensor_bytes(a)
+        parts.append(_varint(fields[name].number << 3 | 2) + _varint(len(body)) + body)
+    return b"".join(parts)
+
+
+def action_payload(time: float, action: np.ndarray, sequence: int, iteration: int) -> bytes:
+    """A serialised ActionSample: the action for the state at ``time``."""
     return spb.ActionSample(time=time, action=action.tolist(), sequence=sequence,
-                            iteration=iteration)
+                            iteration=iteration).SerializeToString()
 
 
-def plan_message(traj: Trajectory, iteration: int) -> spb.Plan:
-    """A Plan message of the published trajectory."""
-    return spb.Plan(iteration=iteration, steps=len(traj.times), times=tensor(traj.times),
-                    states=tensor(traj.states), actions=tensor(traj.actions),
-                    total_return=traj.total_return)
+def plan_payload(traj: Trajectory, iteration: int) -> bytes:
+    """A serialised Plan of the published trajectory."""
+    return serialize(spb.Plan(iteration=iteration, steps=len(traj.times),
+                              total_return=traj.total_return),
+                     times=traj.times, states=traj.states, actions=traj.actions)
 
 
-def traces_message(names: list[str], best: np.ndarray, candidates: np.ndarray,
-                   iteration: int) -> spb.Traces:
-    """A Traces message: ``best`` ``(T, ntrace, 3)``, ``candidates`` ``(K, T, ntrace, 3)``."""
-    return spb.Traces(iteration=iteration, names=names, best=tensor(best),
-                      candidates=tensor(candidates))
+def traces_payload(names: list[str], best: np.ndarray, candidates: np.ndarray,
+                   iteration: int) -> bytes:
+    """A serialised Traces: ``best`` ``(T, ntrace, 3)``, ``candidates`` ``(K, T, ntrace, 3)``."""
+    return serialize(spb.Traces(iteration=iteration, names=names), best=best,
+                     candidates=candidates)
 
 
-def costs_message(terms: list[str], weights: np.ndarray, traj: Trajectory,
-                  iteration: int) -> spb.Costs:
-    """A Costs message of the published trajectory under the current weights."""
-    return spb.Costs(iteration=iteration, terms=terms, weights=weights.tolist(),
-                     term_values=tensor(traj.term_values), stage_costs=tensor(traj.costs),
-                     total_return=traj.total_return,
-                     total=float(np.dot(weights, traj.term_values[0])))
+def costs_payload(terms: list[str], weights: np.ndarray, traj: Trajectory,
+                  iteration: int) -> bytes:
+    """A serialised Costs of the published trajectory under the current weights."""
+    return serialize(spb.Costs(iteration=iteration, terms=terms, weights=weights.tolist(),
+                               total_return=traj.total_return,
+                               total=float(np.dot(weights, traj.term_values[0]))),
+                     term_values=traj.term_values, stage_costs=traj.costs)
 
 
 def describe_agent(agent_id: str, agent, stream_key: str = "") -> pb.CreateAgentResponse:

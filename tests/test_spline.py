@@ -89,3 +89,16 @@ def test_policy_clamps_and_is_immutable():
     empty = SplinePolicy([], np.zeros((0, 1)), Interpolation.CUBIC, np.array([0.5]),
                          np.array([1.0]))
     np.testing.assert_array_equal(empty.action(3.0), [0.5])  # zeros, clamped into range
+
+
+@pytest.mark.parametrize("kind", ALL)
+def test_scalar_action_is_exactly_the_vectorised_one(kind):
+    # GetAction's scalar path must give bit-identical actions to the batch path.
+    rng = np.random.default_rng(3)
+    t = np.sort(rng.random(7))
+    policy = SplinePolicy(t, rng.standard_normal((7, 3)), kind, np.full(3, -1.5), np.full(3, 1.5))
+    query = np.concatenate([rng.random(200) * 1.4 - 0.2, t])  # inside, outside and at nodes
+    np.testing.assert_array_equal(np.array([policy.action(q) for q in query]),
+                                  policy.actions(query))
+    single = SplinePolicy([0.5], [[0.2, 3.0, -3.0]], kind, np.full(3, -1.5), np.full(3, 1.5))
+    np.testing.assert_array_equal(single.action(0.0), [0.2, 1.5, -1.5])
