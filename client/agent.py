@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import subprocess
 import sys
+import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -106,9 +107,11 @@ def start_server(*args: str) -> tuple[subprocess.Popen, str]:
     """
     if not any(a.startswith(("--no-zenoh", "--zenoh-port", "--zenoh-config")) for a in args):
         args = ("--zenoh-port", "0", *args)
+    # The server's log goes to a file, not a pipe nobody reads (a full pipe would block it).
+    log = tempfile.TemporaryFile(mode="w+")
     proc = subprocess.Popen(
         [sys.executable, "-m", "recede.server.cli", "serve", "--port", "0", *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE, stderr=log, text=True,
     )
     seen = []
     for line in proc.stdout:
@@ -118,7 +121,9 @@ def start_server(*args: str) -> tuple[subprocess.Popen, str]:
         if len(seen) > 20:
             break
     proc.kill()
-    raise RuntimeError(f"recede serve did not start: {''.join(seen)}{proc.stderr.read()}")
+    proc.wait()
+    log.seek(0)
+    raise RuntimeError(f"recede serve did not start: {''.join(seen)}{log.read()}")
 
 
 class Agent(contextlib.AbstractContextManager):

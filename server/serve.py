@@ -139,6 +139,10 @@ def serve(host: str, port: int, workers: int, max_agents: int, zenoh_config=None
     once ready.
     """
     logging.basicConfig(level=logging.INFO, format="recede: %(levelname)s: %(message)s")
+    if zenoh_config is not None:
+        import zenoh
+
+        zenoh.init_log_from_env_or("error")  # RUST_LOG overrides
     server = create_server(host, port, workers, max_agents, zenoh_config=zenoh_config,
                            server_id=server_id)
     if server.streams is not None:
