@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -43,9 +42,8 @@ from mujoco import rollout as mj_rollout
 import bench_server
 import bench_stream
 from recede.server.agent import Agent
-from recede.server.demo import run_closed_loop
 from recede.server.planners import settings_by_prefix
-from recede.server.registry import task_definitions
+from recede.server import taskbench
 from recede.server.rollout import available_cpus
 from recede.server.spec import load_mjcf, parse_task_spec
 from recede.server.task import Task
@@ -294,25 +292,6 @@ def bench_derivative_planner(agent: Agent, iterations: int, plant_steps: int) ->
     }
 
 
-def _machine() -> dict:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "cpus": available_cpus(),
-        "python": platform.python_version(),
-        "mujoco": mujoco.__version__,
-        "numpy": np.__version__,
-        "platform": platform.platform(),
-    }
-
-
 def bench_iteration(agent: Agent, rounds: int, reps: int) -> dict:
     """Alternates planner iterations and raw rollouts of the same batch; returns medians.
 
@@ -364,27 +343,6 @@ def bench_iteration(agent: Agent, rounds: int, reps: int) -> dict:
         "overhead_us": 1e6 * (plan - rawt),
         "samples": len(plan_times),
     }
-
-
-def bench_demos() -> list[dict]:
-    """Each registered task's default closed-loop demo."""
-    rows = []
-    for name in task_definitions():
-        with Agent(name, seed=0) as agent:
-            result = run_closed_loop(agent, agent.task.demo_duration)
-        rows.append({
-            "task": name,
-            "planner": result.planner,
-            "sim_time": result.sim_time,
-            "wall_time": result.wall_time,
-            "realtime_factor": result.realtime_factor,
-            "mean_cost": result.mean_cost,
-            "success": None if result.success is None else bool(result.success.success),
-            "reason": None if result.success is None else result.success.reason,
-        })
-        print(f"  demo {name}: {result.realtime_factor:.2f}x real time, success "
-              f"{rows[-1]['success']}", file=sys.stderr)
-    return rows
 
 
 def _markdown(results: dict) -> str:
@@ -440,16 +398,8 @@ def _markdown(results: dict) -> str:
         "",
         *bench_server.markdown(results["server"]),
         *bench_stream.markdown(results["stream"]),
-        "## Closed-loop demos (`recede demo TASK`, defaults, seed 0)",
-        "",
-        "| task | planner | sim time (s) | wall time (s) | real-time factor | mean cost | success |",
-        "|---|---|---|---|---|---|---|",
     ]
-    for r in results["demos"]:
-        lines.append(
-            f"| {r['task']} | {r['planner']} | {r['sim_time']:.2f} | {r['wall_time']:.2f} | "
-            f"{r['realtime_factor']:.2f} | {r['mean_cost']:.3f} | {r['success']} |"
-        )
+    lines += taskbench.markdown(results["demos"], results["machine"], results["date"])
     return "\n".join(lines) + "\n"
 
 
@@ -462,7 +412,7 @@ def main() -> int:
     args = parser.parse_args()
     rounds, reps = (2, 50) if args.quick else (5, 200)
 
-    results = {"machine": _machine(), "date": time.strftime("%Y-%m-%d"), "iteration": {}}
+    results = {"machine": taskbench.machine(), "date": time.strftime("%Y-%m-%d"), "iteration": {}}
     print("iteration: cartpole 32 x 25", file=sys.stderr)
     with Agent("cartpole", settings={"sampling_trajectories": 32, "agent_horizon": 0.24}) as a:
         results["iteration"]["cartpole (small batch)"] = bench_iteration(a, rounds, reps)
@@ -494,7 +444,7 @@ def main() -> int:
     print("streaming", file=sys.stderr)
     results["stream"] = bench_stream.bench_stream(quick=args.quick)
     print("demos", file=sys.stderr)
-    results["demos"] = bench_demos()
+    results["demos"] = taskbench.bench_tasks()
 
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(results, indent=2) + "\n")

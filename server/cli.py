@@ -34,6 +34,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
         agent = task.spec.agent
         planner = planner_class(agent.planner).name
         terms = ", ".join(f"{t.name}[{t.dim}]" for t in task.spec.terms)
+        if args.verbose:
+            terms += f"  ({definition.source}: {definition.xml_path})"
         rows.append((name, planner, f"{agent.horizon:g} s", terms))
     width = max(len(r[0]) for r in rows)
     print(f"{'task':<{width}}  {'planner':<9} {'horizon':<8} terms")
@@ -172,10 +174,26 @@ def _cmd_health(args: argparse.Namespace) -> int:
     return 0 if reply.status == health_pb2.HealthCheckResponse.SERVING else 1
 
 
+def _cmd_bench_tasks(args: argparse.Namespace) -> int:
+    from recede.server.taskbench import main as bench
+
+    if args.iterations < 1:
+        print("recede: --iterations must be >= 1", file=sys.stderr)
+        return 2
+    return bench(args)
+
+
 def _cmd_watch(args: argparse.Namespace) -> int:
     from recede.client.watch import watch
 
     return watch(args)
+
+
+def _task_paths(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tasks", action="append", default=[], metavar="PATH",
+                   help="also load the user's tasks from PATH: a task folder (task.xml + "
+                   "residual.py), a folder of them, or a .py file (repeatable); installed "
+                   "plugins (entry points 'recede.tasks') load by themselves")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -187,6 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("tasks", help="list the registered tasks", description="List the tasks: "
                        "name, default planner, horizon and cost terms.")
+    _task_paths(p)
+    p.add_argument("--verbose", "-v", action="store_true", help="also say where each comes from")
     p.set_defaults(run=_cmd_tasks)
 
     p = sub.add_parser(
@@ -198,6 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
         "criterion fails.",
     )
     p.add_argument("task", help="task name (see 'recede tasks')")
+    _task_paths(p)
     p.add_argument("--planner", help="planner name (default: the task's agent_planner)")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the task's)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -232,6 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=50051, help="port (default 50051; 0 picks one)")
     p.add_argument("--workers", type=int, default=8, help="RPC worker threads (default 8)")
     p.add_argument("--max-agents", type=int, default=16, help="agents at once (default 16)")
+    _task_paths(p)
     z = p.add_argument_group(
         "streaming", "Every agent's state, action, plan, traces, costs and stats are published "
         "over Eclipse Zenoh under recede/SERVER_ID/AGENT_ID/... (see proto/recede/v1/stream.proto)."
@@ -245,6 +267,30 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--no-zenoh", action="store_true", help="turn streaming off")
     z.add_argument("--server-id", help="SERVER_ID in stream keys (default: the host name)")
     p.set_defaults(run=_cmd_serve)
+
+    p = sub.add_parser("bench", help="benchmarks (see 'recede bench tasks --help')",
+                       description="Benchmarks of the installed recede.")
+    bench = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
+    q = bench.add_parser(
+        "tasks",
+        help="every task in closed loop at a fixed planning budget",
+        description="Run each task in closed loop from its home keyframe with its default "
+        "planner, a fixed number of planner iterations per control step, for a fixed sim "
+        "duration; report success, mean and final cost and the real-time factor. Writes a "
+        "section of BENCHMARKS.md and a JSON file. Exits 1 if a task fails its criterion.",
+    )
+    q.add_argument("--tasks", nargs="+", default=[], metavar="NAME_OR_PATH",
+                   help="tasks to run (default: all); a path loads the user's tasks from it")
+    q.add_argument("--duration", type=float, help="sim seconds per task (default: the task's)")
+    q.add_argument("--iterations", type=int, default=1,
+                   help="planner iterations per control step (default 1)")
+    q.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    q.add_argument("--output", default="BENCHMARKS.md",
+                   help="markdown file whose task section is replaced (default BENCHMARKS.md; "
+                   "'' to skip)")
+    q.add_argument("--json", default="benchmarks/results/tasks.json",
+                   help="JSON results (default benchmarks/results/tasks.json; '' to skip)")
+    q.set_defaults(run=_cmd_bench_tasks)
 
     p = sub.add_parser(
         "health",
@@ -290,6 +336,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("recede: --duration must be > 0", file=sys.stderr)
         return 2
     try:
+        if getattr(args, "tasks", None) and args.command != "bench":
+            from recede.server.registry import add_tasks
+
+            for path in args.tasks:
+                add_tasks(path)
         return args.run(args)
     except (RecedeError, TaskSpecError, RuntimeError) as e:
         print(f"recede: {e}", file=sys.stderr)

@@ -133,6 +133,8 @@ def run_closed_loop(
         rows["qvel"].append(s.qvel)
         rows["ctrl"].append(agent.get_action())
         rows["mocap_pos"].append(s.mocap_pos)
+        rows["mocap_quat"].append(s.mocap_quat)
+        rows["userdata"].append(s.userdata)
         rows["term_values"].append(row)
         rows["cost"].append(float(np.dot(agent.config.weights, row)))
         rows["mode"].append(agent.config.params.mode_index)

@@ -152,6 +152,8 @@ class ClosedLoopLog:
         qvel: ``(N, nv)``.
         ctrl: ``(N, nu)``.
         mocap_pos: ``(N, nmocap, 3)``.
+        mocap_quat: ``(N, nmocap, 4)``.
+        userdata: ``(N, nuserdata)``.
         term_values: ``(N, M)`` unweighted cost-term values.
         cost: ``(N,)`` weighted stage cost (no risk transform).
         mode: ``(N,)`` mode index.
@@ -163,6 +165,8 @@ class ClosedLoopLog:
     qvel: np.ndarray
     ctrl: np.ndarray
     mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+    userdata: np.ndarray
     term_values: np.ndarray
     cost: np.ndarray
     mode: np.ndarray

@@ -1,0 +1,1 @@
+"""Quadrotor: fly through a sequence of goal poses."""
