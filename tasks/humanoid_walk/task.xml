@@ -1,0 +1,40 @@
+<mujoco model="humanoid walk task">
+  <include file="../humanoid_stand/model.xml"/>
+
+  <custom>
+    <numeric name="agent_planner" data="0"/>
+    <numeric name="agent_horizon" data="0.35"/>
+    <numeric name="agent_timestep" data="0.015"/>
+    <numeric name="sampling_trajectories" data="48"/>
+    <numeric name="sampling_spline_points" data="3"/>
+    <numeric name="sampling_exploration" data="0.1"/>
+    <numeric name="residual_Torso" data="1.3 1 1.7"/>
+    <numeric name="residual_Speed" data="0.5 -3 3"/>
+    <numeric name="residual_Heading" data="0 -3.14159 3.14159"/>
+  </custom>
+
+  <sensor>
+    <!-- Cost terms: user="norm weight weight_lo weight_hi [norm params]". -->
+    <user name="Height" dim="1" user="7 5 0 10 0.1 4"/>
+    <user name="Balance" dim="2" user="1 5 0 10 0.02 4"/>
+    <user name="Upright" dim="4" user="2 5 0 10 0.01"/>
+    <user name="Heading" dim="2" user="0 1 0 10"/>
+    <user name="Posture" dim="21" user="0 0.025 0 1"/>
+    <user name="Velocity" dim="2" user="7 2 0 10 0.2 4"/>
+    <user name="Control" dim="21" user="3 0.1 0 1 0.3"/>
+    <framepos name="trace0" objtype="site" objname="head"/>
+    <framepos name="head_position" objtype="site" objname="head"/>
+    <framepos name="torso_position" objtype="site" objname="torso"/>
+    <framezaxis name="torso_zaxis" objtype="site" objname="torso"/>
+    <framexaxis name="torso_xaxis" objtype="site" objname="torso"/>
+    <framezaxis name="pelvis_zaxis" objtype="site" objname="pelvis"/>
+    <framepos name="left_foot_position" objtype="site" objname="left_foot"/>
+    <framepos name="right_foot_position" objtype="site" objname="right_foot"/>
+    <subtreecom name="torso_subtreecom" body="torso"/>
+    <subtreelinvel name="torso_subtreelinvel" body="torso"/>
+  </sensor>
+
+  <keyframe>
+    <key name="home" qpos="0 0 1.283 1 0 0 0  0 0 0  0 0 0 0 0 0  0 0 0 0 0 0  0 0 0 0 0 0"/>
+  </keyframe>
+</mujoco>
