@@ -16,5 +16,5 @@ class QuadrupedHill(Quadruped):
     """A quadruped on hilly terrain following waypoints."""
 
     name = "quadruped_hill"
-    demo_duration = 12.0
+    demo_duration = 15.0
     waypoint_numeric, waypoint_dim = "waypoints", 3

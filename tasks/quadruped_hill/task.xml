@@ -25,7 +25,7 @@
   <sensor>
     <!-- Cost terms: user="norm weight weight_lo weight_hi [norm params]". -->
     <user name="Upright" dim="2" user="6 1 0 10 0.05"/>
-    <user name="Height" dim="1" user="6 4 0 10 0.04"/>
+    <user name="Height" dim="1" user="6 2 0 10 0.04"/>
     <user name="Position" dim="2" user="2 1 0 10 0.1"/>
     <user name="Heading" dim="2" user="0 0.5 0 10"/>
     <user name="Posture" dim="12" user="0 0.02 0 1"/>
