@@ -1,0 +1,1 @@
+"""Hand: a four-finger hand reorients a cube to a goal orientation."""

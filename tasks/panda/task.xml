@@ -17,7 +17,7 @@
     <!-- Cost terms: user="norm weight weight_lo weight_hi [norm params]". -->
     <user name="Reach" dim="3" user="2 4 0 10 0.005"/>
     <user name="Bring" dim="3" user="2 2 0 10 0.003"/>
-    <user name="Orientation" dim="3" user="0 0.1 0 1"/>
+    <user name="Orientation" dim="3" user="0 0.2 0 10"/>
     <user name="Grasp" dim="1" user="0 100 0 1000"/>
     <user name="Point Down" dim="3" user="0 3 0 10"/>
     <user name="Posture" dim="7" user="0 0.01 0 1"/>
