@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 
 from recede.client.agent import Agent as RemoteAgent
-from recede.client.loop import RemotePlant
+from recede.client.loop import RemotePlant, adopt
 from recede.client.stream import Streams, state_message
 from recede.server.task import Task
 
@@ -85,15 +85,13 @@ class ZenohPlant(RemotePlant):
                 return sample.action
 
     def _adopt_goals(self, time: float) -> None:
-        # The server's transition may have moved goals (mocap, userdata): take them over.
+        # The server's transition may have moved goals (mocap, userdata) or reset the state.
         try:
             state = self._states.get(timeout=0.0)
         except TimeoutError:
             return
-        if state.time == time and state.mocap_pos.size == self.data.mocap_pos.size:
-            self.data.mocap_pos[:] = state.mocap_pos
-            self.data.mocap_quat[:] = state.mocap_quat
-            self.data.userdata[:] = state.userdata
+        if state.time == time and state.qpos.size == self.data.qpos.size:
+            adopt(self.data, state)
 
     def step(self):
         """One physics step with the action the server sent for the current state."""

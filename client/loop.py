@@ -25,6 +25,16 @@ from recede.server.task import Rollout, Task
 HOME_KEYFRAME = "home"
 
 
+def adopt(data: mujoco.MjData, state: State) -> None:
+    """Takes over the server's state after its transition: moved goals, or a reset object."""
+    data.qpos[:] = state.qpos
+    data.qvel[:] = state.qvel
+    data.act[:] = state.act
+    data.mocap_pos[:] = state.mocap_pos
+    data.mocap_quat[:] = state.mocap_quat
+    data.userdata[:] = state.userdata
+
+
 class RemotePlant:
     """A local plant of ``task`` under a remote agent's control.
 
@@ -66,10 +76,8 @@ class RemotePlant:
         after = self.client.set_state(time=d.time, qpos=d.qpos, qvel=d.qvel, act=d.act,
                                       mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat,
                                       userdata=d.userdata)
-        # The server ran the task's transition: adopt the goals it moved.
-        d.mocap_pos[:] = after.mocap_pos
-        d.mocap_quat[:] = after.mocap_quat
-        d.userdata[:] = after.userdata
+        # The server ran the task's transition: adopt what it changed (goals, or a reset).
+        adopt(d, after)
 
     def planner_step(self, iterations: int = 1) -> None:
         """Sends the state and plans (or, planning in the background, just sends the state)."""

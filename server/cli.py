@@ -28,6 +28,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     from recede.server.planners import planner_class
     from recede.server.registry import task_definitions
 
+    if args.check:
+        return _check_tasks(args)
     rows = []
     for name, definition in task_definitions().items():
         task = definition.load()
@@ -42,6 +44,24 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     for name, planner, horizon, terms in rows:
         print(f"{name:<{width}}  {planner:<9} {horizon:<8} {terms}")
     return 0
+
+
+def _check_tasks(args: argparse.Namespace) -> int:
+    from recede.server.conformance import ConformanceError, check_task
+    from recede.server.registry import task_definitions
+
+    names = args.names or sorted(task_definitions())
+    failed = 0
+    for name in names:
+        try:
+            report = check_task(name)
+        except (ConformanceError, RecedeError, TaskSpecError) as e:
+            print(f"FAIL {name}: {e}")
+            failed += 1
+            continue
+        print(f"ok   {name}: {report.planner}, {report.terms} terms, one iteration "
+              f"{1e3 * report.iteration_seconds:.1f} ms")
+    return 1 if failed else 0
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -207,6 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "name, default planner, horizon and cost terms.")
     _task_paths(p)
     p.add_argument("--verbose", "-v", action="store_true", help="also say where each comes from")
+    p.add_argument("--check", action="store_true",
+                   help="run the conformance checks (home keyframe, names, residual shapes, "
+                   "costs, one iteration and one step); exit 1 if any task fails")
+    p.add_argument("names", nargs="*", metavar="TASK", help="with --check: only these tasks")
     p.set_defaults(run=_cmd_tasks)
 
     p = sub.add_parser(

@@ -280,7 +280,9 @@ class Task:
         """Adapts the task to the agent's progress on the real state (called every plant step).
 
         It may mutate ``data.mocap_pos``, ``data.mocap_quat`` and ``data.userdata`` (goals live
-        there, because they are copied into every rollout) and return a new mode.
+        there, because they are copied into every rollout) and return a new mode. It may also
+        reset the physical state (``qpos``, ``qvel``, ``act``; then call ``mj_forward``), e.g.
+        to put a dropped object back: the agent's state and remote plants adopt it.
 
         Args:
             model: the plant model.

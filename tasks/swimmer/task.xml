@@ -4,7 +4,9 @@
   <custom>
     <numeric name="agent_planner" data="2"/>
     <numeric name="agent_horizon" data="0.7"/>
-    <numeric name="agent_timestep" data="0.01"/>
+    <!-- 0.02 s knots and derivatives at every other knot: faster than real time on 2 cores. -->
+    <numeric name="agent_timestep" data="0.02"/>
+    <numeric name="ilqg_derivative_skip" data="1"/>
     <numeric name="ilqg_num_rollouts" data="4"/>
     <!-- The target moves once the nose is this close (m). -->
     <numeric name="residual_Target radius" data="0.05 0.01 0.2"/>
