@@ -3,7 +3,7 @@
      actuators). A mocap ghost cube shows the goal orientation. -->
 <mujoco model="hand">
   <compiler angle="radian"/>
-  <option timestep="0.004" cone="elliptic" impratio="10"/>
+  <option timestep="0.005" cone="elliptic" impratio="10"/>
   <size nuserdata="2"/>
 
   <default>
