@@ -98,10 +98,7 @@ class ZenohPlant(RemotePlant):
         self._action = np.asarray(self._exchange())
         self.data.ctrl[:] = self._action
         mujoco.mj_step(self.model, self.data)
-        if self.realtime:
-            ahead = (self.data.time - self._sim_start) - (_time.perf_counter() - self._wall_start)
-            if ahead > 0:
-                _time.sleep(ahead)
+        self._pace()
         return self.state
 
     def close(self) -> None:

@@ -93,11 +93,15 @@ class RemotePlant:
         """One plant step with the remote action (paced to real time if asked)."""
         self.data.ctrl[:] = self.get_action()
         mujoco.mj_step(self.model, self.data)
+        self._pace()
+        return self.state
+
+    def _pace(self) -> None:
+        """With ``realtime``, sleeps while the plant is ahead of the wall clock."""
         if self.realtime:
             ahead = (self.data.time - self._sim_start) - (_time.perf_counter() - self._wall_start)
             if ahead > 0:
                 _time.sleep(ahead)
-        return self.state
 
     def cost_term_values(self) -> dict[str, float]:
         """Each term's unweighted norm at the plant's state (computed locally)."""
