@@ -427,7 +427,9 @@ def main() -> int:
               f"{r['threads']} threads, {r['execution']})", file=sys.stderr)
     results["derivatives"] = {}
     print("ilqg: swimmer", file=sys.stderr)
-    with Agent("swimmer") as a:
+    # Every knot differentiated at the original 0.01 s knots (the task now plans with 0.02 s knots
+    # and derivatives at every other knot), so derivatives and bare calls cover the same knots.
+    with Agent("swimmer", settings={"agent_timestep": 0.01, "ilqg_derivative_skip": 0}) as a:
         results["derivatives"]["swimmer"] = bench_derivative_planner(a, 10 if args.quick else 30, 1)
     print("ilqg: humanoid-sized", file=sys.stderr)
     spec, model = load_mjcf(xml=_humanoid_xml())

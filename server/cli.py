@@ -212,8 +212,8 @@ def _cmd_watch(args: argparse.Namespace) -> int:
 def _task_paths(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tasks", action="append", default=[], metavar="PATH",
                    help="also load the user's tasks from PATH: a task folder (task.xml + "
-                   "residual.py), a folder of them, or a .py file (repeatable); installed "
-                   "plugins (entry points 'recede.tasks') load by themselves")
+                   "residual.py), a folder of them, a .py file or a module name (repeatable); "
+                   "installed plugins (entry points 'recede.tasks') load by themselves")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -6,7 +6,7 @@ Three sources, one namespace (names must not clash):
 * plugins: entry points in the group ``recede.tasks`` of installed distributions, each naming a
   module (``"mytasks"``) or a ``Task`` subclass (``"mytasks.arm:Arm"``);
 * the user's: :func:`add_tasks` with a path (``recede serve --tasks PATH``): a task folder, a
-  folder of task folders, or a Python file.
+  folder of task folders, a Python file, or an importable module's name.
 
 A task folder ``<name>/`` holds ``task.xml`` and ``residual.py`` defining exactly one
 :class:`~recede.server.task.Task` subclass whose ``name`` is the folder's name. A module (a
@@ -21,6 +21,7 @@ import importlib
 import importlib.util
 import inspect
 import logging
+import re
 import sys
 import threading
 from dataclasses import dataclass
@@ -40,6 +41,7 @@ log = logging.getLogger("recede.server")
 TASK_FILE = "task.xml"
 RESIDUAL_MODULE = "residual"
 ENTRY_POINT_GROUP = "recede.tasks"
+_MODULE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
 
 
 def _task_classes(module: ModuleType) -> list[type[Task]]:
@@ -221,8 +223,9 @@ def add_tasks(path: str | Path) -> list[str]:
     """Registers the user's tasks from a path.
 
     Args:
-        path: a task folder (``task.xml`` + ``residual.py``), a folder of task folders, or a
-            Python file whose ``Task`` subclasses name their MJCF in ``task_file``.
+        path: a task folder (``task.xml`` + ``residual.py``), a folder of task folders, a
+            Python file, or an importable module's name; in the last two, ``Task`` subclasses
+            name their MJCF in ``task_file``.
 
     Returns:
         The names added.
@@ -231,9 +234,17 @@ def add_tasks(path: str | Path) -> list[str]:
         TaskSpecError: nothing usable at ``path``, a module that fails to import, or a name
             that clashes with a registered task.
     """
+    text = str(path)
     path = Path(path).expanduser().resolve()
     source = str(path)
-    if _is_task_folder(path):
+    if not path.exists() and _MODULE_NAME.fullmatch(text):
+        try:  # an importable module's name, e.g. "mytasks.arm"
+            module = importlib.import_module(text)
+        except ImportError as e:
+            raise TaskSpecError(f"--tasks {text}: no such path, and importing it as a module "
+                                f"failed: {e}") from None
+        found = _module_definitions(module, f"module {text}")
+    elif _is_task_folder(path):
         found = [_folder_definition(path, f"recede_user_tasks.{path.name}.{RESIDUAL_MODULE}",
                                     source, file=True)]
     elif path.is_dir():
@@ -247,8 +258,8 @@ def add_tasks(path: str | Path) -> list[str]:
         module = _import_file(path, f"recede_user_tasks.{path.stem}")
         found = _module_definitions(module, source)
     else:
-        raise TaskSpecError(f"--tasks {path}: expected a task folder, a folder of task folders "
-                            "or a .py file")
+        raise TaskSpecError(f"--tasks {path}: expected a task folder, a folder of task folders, "
+                            "a .py file or an importable module name")
     existing = _all()
     for definition in found:
         other = existing.get(definition.name)

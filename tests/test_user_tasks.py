@@ -94,9 +94,19 @@ def test_a_python_file_with_task_file(tmp_path):
     check_task("slider")
 
 
+def test_an_importable_module_by_name(tmp_path, monkeypatch):
+    _slider_module(tmp_path / "pkg" / "mytasks")
+    (tmp_path / "pkg" / "mytasks" / "__init__.py").write_text("")
+    monkeypatch.syspath_prepend(str(tmp_path / "pkg"))
+    assert registry.add_tasks("mytasks.slider_task") == ["slider"]
+    assert registry.task_definition("slider").source == "module mytasks.slider_task"
+    with pytest.raises(TaskSpecError, match="importing it as a module failed"):
+        registry.add_tasks("no_such_module_here")
+
+
 def test_bad_paths_and_clashes_are_explained(tmp_path):
     with pytest.raises(TaskSpecError, match="expected a task folder"):
-        registry.add_tasks(tmp_path / "missing")
+        registry.add_tasks(tmp_path / "missing.xml")
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(TaskSpecError, match="no task folders in it"):

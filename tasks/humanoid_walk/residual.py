@@ -4,7 +4,8 @@ Terms (after MJPC's Humanoid Walk, with its term slices in the declared order): 
 height above the mean foot height minus ``Torso``), Balance (capture point minus the point
 between the feet, horizontally), Upright (torso and pelvis z axes tilted off vertical, x and y),
 Heading (torso x axis in the plane minus the heading direction), Posture (joint angles from the
-home posture), Velocity (centre-of-mass velocity minus ``Speed`` along the heading), Control.
+home posture), Velocity (centre-of-mass velocity minus ``Speed`` along the heading), Move Feet
+(centre-of-mass velocity minus the mean foot velocity: feet that keep up step), Control.
 Success: over the last 2 s the torso stays above 1.0 m and the mean velocity along the heading is
 within 0.3 m/s of ``Speed``.
 """
@@ -43,6 +44,8 @@ class HumanoidWalk(Task):
         key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "home")
         self._posture = model.key_qpos[key, self._joints].copy()
         self._root = self.joint_qpos("root")
+        self._left_vel = self.sensor("left_foot_velocity")
+        self._right_vel = self.sensor("right_foot_velocity")
 
     def residual(self, rollout: Rollout, params: Mapping[str, float]) -> np.ndarray:
         B, T = rollout.shape
@@ -50,7 +53,7 @@ class HumanoidWalk(Task):
         heading = params["Heading"]
         direction = np.array([np.cos(heading), np.sin(heading)])
         com_vel = rollout.sensor(self._com_vel)
-        r = np.empty((B, T, 53))
+        r = np.empty((B, T, 55))
         feet_z = 0.5 * (left[..., 2] + right[..., 2])
         r[..., 0] = rollout.sensor(self._torso)[..., 2] - feet_z - params["Torso"]
         r[..., 1:3] = balance_error(rollout.sensor(self._com), com_vel, left, right)
@@ -59,7 +62,9 @@ class HumanoidWalk(Task):
         r[..., 7:9] = rollout.sensor(self._torso_x)[..., :2] - direction
         r[..., 9:30] = rollout.qpos[..., self._joints] - self._posture
         r[..., 30:32] = com_vel[..., :2] - params["Speed"] * direction
-        r[..., 32:53] = rollout.ctrl
+        feet_vel = 0.5 * (rollout.sensor(self._left_vel) + rollout.sensor(self._right_vel))
+        r[..., 32:34] = com_vel[..., :2] - feet_vel[..., :2]
+        r[..., 34:55] = rollout.ctrl
         return r
 
     def success(self, log: ClosedLoopLog) -> Success:

@@ -21,6 +21,7 @@
     <user name="Heading" dim="2" user="0 1 0 10"/>
     <user name="Posture" dim="21" user="0 0.025 0 1"/>
     <user name="Velocity" dim="2" user="7 2 0 10 0.2 4"/>
+    <user name="Move Feet" dim="2" user="7 1 0 10 0.5 3"/>
     <user name="Control" dim="21" user="3 0.1 0 1 0.3"/>
     <framepos name="trace0" objtype="site" objname="head"/>
     <framepos name="head_position" objtype="site" objname="head"/>
@@ -32,6 +33,8 @@
     <framepos name="right_foot_position" objtype="site" objname="right_foot"/>
     <subtreecom name="torso_subtreecom" body="torso"/>
     <subtreelinvel name="torso_subtreelinvel" body="torso"/>
+    <framelinvel name="left_foot_velocity" objtype="site" objname="left_foot"/>
+    <framelinvel name="right_foot_velocity" objtype="site" objname="right_foot"/>
   </sensor>
 
   <keyframe>
