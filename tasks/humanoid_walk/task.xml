@@ -5,7 +5,7 @@
     <numeric name="agent_planner" data="0"/>
     <numeric name="agent_horizon" data="0.35"/>
     <numeric name="agent_timestep" data="0.015"/>
-    <numeric name="sampling_trajectories" data="48"/>
+    <numeric name="sampling_trajectories" data="64"/>
     <numeric name="sampling_spline_points" data="3"/>
     <numeric name="sampling_exploration" data="0.1"/>
     <numeric name="residual_Torso" data="1.3 1 1.7"/>
@@ -15,14 +15,14 @@
 
   <sensor>
     <!-- Cost terms: user="norm weight weight_lo weight_hi [norm params]". -->
-    <user name="Height" dim="1" user="7 5 0 10 0.1 4"/>
-    <user name="Balance" dim="2" user="1 5 0 10 0.02 4"/>
+    <user name="Height" dim="1" user="6 100 0 200 0.1"/>
+    <user name="Balance" dim="2" user="2 100 0 200 0.1"/>
     <user name="Upright" dim="4" user="2 5 0 10 0.01"/>
     <user name="Heading" dim="2" user="0 1 0 10"/>
     <user name="Posture" dim="21" user="0 0.025 0 1"/>
-    <user name="Velocity" dim="2" user="7 2 0 10 0.2 4"/>
+    <user name="Velocity" dim="2" user="0 40 0 100"/>
     <user name="Move Feet" dim="2" user="7 1 0 10 0.5 3"/>
-    <user name="Control" dim="21" user="3 0.1 0 1 0.3"/>
+    <user name="Control" dim="21" user="3 0.025 0 1 0.3"/>
     <framepos name="trace0" objtype="site" objname="head"/>
     <framepos name="head_position" objtype="site" objname="head"/>
     <framepos name="torso_position" objtype="site" objname="torso"/>
