@@ -6,7 +6,8 @@ planner and settings, and a fixed budget of planner iterations per control step.
 task's success verdict, mean and final weighted cost, and the real-time factor at that budget
 (sim time / wall time: above 1, the loop plans faster than real time). Results go to a section of
 ``BENCHMARKS.md`` (between markers, so the rest of the file stays) and to a JSON file, with the
-machine's description.
+machine's description. A run of some tasks (``--tasks``) updates their rows and keeps the other
+tasks' rows from the JSON file of the last run.
 """
 
 from __future__ import annotations
@@ -149,6 +150,12 @@ def main(args) -> int:
     names = [known[n.lower()] for n in names]
     rows = bench_tasks(names or None, args.duration, args.iterations, args.seed)
     host, date = machine(), time.strftime("%Y-%m-%d")
+    if names and args.json and Path(args.json).is_file():
+        # A partial run updates its tasks' rows and keeps the others' from the last run.
+        earlier = json.loads(Path(args.json).read_text()).get("tasks", [])
+        fresh = {r["task"] for r in rows}
+        rows = sorted([r for r in earlier if r["task"] not in fresh] + rows,
+                      key=lambda r: r["task"])
     section = markdown(rows, host, date)
     print("\n".join(section[1:-1]))
     if args.output:

@@ -204,9 +204,12 @@ def test_bench_tasks_writes_its_section(tmp_path):
     assert "Machine:" in text
     again = subprocess.run([sys.executable, "-m", "recede.server.cli", "bench", "tasks",
                             "--tasks", "particle", "--duration", "0.3", "--output", str(report),
-                            "--json", ""], capture_output=True, text=True, timeout=TIMEOUT)
+                            "--json", str(tmp_path / "tasks.json")],
+                           capture_output=True, text=True, timeout=TIMEOUT)
     assert again.returncode in (0, 1)
-    assert report.read_text().count("recede bench tasks: begin") == 1  # replaced, not appended
+    text = report.read_text()
+    assert text.count("recede bench tasks: begin") == 1  # replaced, not appended
+    assert "| reacher |" in text  # a partial run keeps the other tasks' rows
     unknown = subprocess.run([sys.executable, "-m", "recede.server.cli", "bench", "tasks",
                               "--tasks", "nope"], capture_output=True, text=True, timeout=TIMEOUT)
     assert unknown.returncode == 2 and "unknown task(s) nope" in unknown.stderr
