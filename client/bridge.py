@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 
 from recede.client.agent import Agent as RemoteAgent
-from recede.client.loop import RemotePlant, adopt
+from recede.client.loop import RemotePlant
 from recede.client.stream import Streams, state_message
 from recede.server.task import Task
 
@@ -91,7 +91,7 @@ class ZenohPlant(RemotePlant):
         except TimeoutError:
             return
         if state.time == time and state.qpos.size == self.data.qpos.size:
-            adopt(self.data, state)
+            state.to_data(self.data)
 
     def step(self):
         """One physics step with the action the server sent for the current state."""

@@ -25,16 +25,6 @@ from recede.server.task import Rollout, Task
 HOME_KEYFRAME = "home"
 
 
-def adopt(data: mujoco.MjData, state: State) -> None:
-    """Takes over the server's state after its transition: moved goals, or a reset object."""
-    data.qpos[:] = state.qpos
-    data.qvel[:] = state.qvel
-    data.act[:] = state.act
-    data.mocap_pos[:] = state.mocap_pos
-    data.mocap_quat[:] = state.mocap_quat
-    data.userdata[:] = state.userdata
-
-
 class RemotePlant:
     """A local plant of ``task`` under a remote agent's control.
 
@@ -77,7 +67,7 @@ class RemotePlant:
                                       mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat,
                                       userdata=d.userdata)
         # The server ran the task's transition: adopt what it changed (goals, or a reset).
-        adopt(d, after)
+        after.to_data(d)
 
     def planner_step(self, iterations: int = 1) -> None:
         """Sends the state and plans (or, planning in the background, just sends the state)."""
