@@ -1,7 +1,8 @@
 """recede's planning engine: tasks, costs, rollouts, planners and the in-process agent.
 
 The engine knows nothing about networking: the gRPC adapter (``service``, ``serve``, ``wire``)
-sits on top of :class:`Agent` and nothing below imports it. Start with :class:`Agent` (one task,
+and the Zenoh adapter (``stream``, ``zenoh_config``) sit on top of :class:`Agent` and nothing
+below imports them. Start with :class:`Agent` (one task,
 planner and plant state) and, to add a task, :class:`Task`.
 """
 
