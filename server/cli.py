@@ -219,7 +219,8 @@ def _task_paths(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``recede``."""
     parser = argparse.ArgumentParser(
-        prog="recede", description="Receding-horizon control with MuJoCo: tasks, planners, demos."
+        prog="recede", description="Receding-horizon control with MuJoCo: tasks, planners, demos, "
+        "the agent server and its streams."
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -268,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "serve",
-        help="run the gRPC agent server",
+        help="run the agent server (gRPC API, Zenoh streaming)",
         description="Serve recede.v1.Agent (plus gRPC health and reflection) until SIGTERM or "
         "SIGINT. Prints 'recede listening on HOST:PORT' once ready. Binds loopback unless told "
         "otherwise.",
