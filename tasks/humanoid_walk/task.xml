@@ -2,9 +2,11 @@
   <include file="../humanoid_stand/model.xml"/>
 
   <custom>
-    <numeric name="agent_planner" data="0"/>
+    <!-- iLQG, as MJPC's Humanoid Walk, on 0.01 s knots: at 0.015 s the planning model is too
+         coarse for the contacts of stepping, and the humanoid stumbles. -->
+    <numeric name="agent_planner" data="2"/>
     <numeric name="agent_horizon" data="0.35"/>
-    <numeric name="agent_timestep" data="0.015"/>
+    <numeric name="agent_timestep" data="0.01"/>
     <numeric name="sampling_trajectories" data="64"/>
     <numeric name="sampling_spline_points" data="3"/>
     <numeric name="sampling_exploration" data="0.1"/>
