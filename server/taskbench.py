@@ -100,8 +100,8 @@ def markdown(rows: Sequence[dict], host: dict, date: str) -> list[str]:
         f"{host['mujoco']}; run on {date}. Each task runs from its `home` keyframe with its "
         "default planner and settings (seed 0) for its demo duration, with "
         f"{rows[0]['iterations_per_step'] if rows else 1} planner iteration(s) per control step. "
-        "Targets: every task meets its success criterion; particle, cartpole, acrobot and "
-        "swimmer run faster than real time.",
+        "Targets: every task meets its success criterion; "
+        f"{', '.join(SMALL_TASKS[:-1])} and {SMALL_TASKS[-1]} run faster than real time.",
         "",
         "| task | planner | control step (s) | sim (s) | wall (s) | real-time factor | mean cost "
         "| final cost | success |",
