@@ -2,7 +2,7 @@
 
 Every function broadcasts over leading axes, so a residual applies them to whole ``(B, T, 4)``
 rollout arrays at once. They match MuJoCo's ``mju_mulQuat``, ``mju_negQuat``, ``mju_rotVecQuat``
-and ``mju_subQuat`` (tested against them).
+and ``mju_subQuat`` (tested against them); the tangent space (``tangent.py``) uses them too.
 """
 
 from __future__ import annotations
@@ -34,16 +34,21 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v + w * t + np.cross(u, t)
 
 
+def log(q: np.ndarray) -> np.ndarray:
+    """``(..., 3)`` rotation vectors of unit quaternions ``(..., 4)``, the shorter way round
+    (``q`` and ``-q`` are the same rotation)."""
+    q = np.where(q[..., :1] < 0.0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1)
+    angle = 2.0 * np.arctan2(s, q[..., 0])
+    scale = np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
+    return v * scale[..., None]
+
+
 def sub(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     """``(..., 3)`` the rotation vector taking ``qb`` to ``qa`` (as ``mju_subQuat(qa, qb)``):
     the angular velocity that, integrated for unit time from ``qb``, reaches ``qa``."""
-    d = mul(conj(qb), qa)
-    # The shorter way round: q and -q are the same rotation.
-    d = np.where(d[..., :1] < 0.0, -d, d)
-    s = np.linalg.norm(d[..., 1:], axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, d[..., :1])
-    safe = np.where(s > 1e-12, s, 1.0)
-    return np.where(s > 1e-12, d[..., 1:] * (angle / safe), 2.0 * d[..., 1:])
+    return log(mul(conj(qb), qa))
 
 
 def angle(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:

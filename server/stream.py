@@ -104,7 +104,6 @@ class AgentStreams:
                 priority=zenoh.Priority.INTERACTIVE_HIGH if fast else zenoh.Priority.DATA,
                 express=fast,
             )
-        self.rejected = 0  # input payloads rejected so far
         self._closed = False
         self._pending: _Snapshot | None = None
         self._wake = threading.Condition()
@@ -188,7 +187,6 @@ class AgentStreams:
                 raise RecedeError(f"payload is not a serialised recede.v1.State ({e})") from None
             self.agent.set_state(**wire.state_fields(message))
         except RecedeError as e:
-            self.rejected += 1
             text = f"{self.key}/{INPUT_STATE}: rejected: {e}"
             log.warning("%s", text)
             self._pub["status"].put(spb.Status(level=spb.Status.ERROR, message=text,

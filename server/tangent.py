@@ -9,19 +9,10 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from recede.server.quat import log as _quat_log
 from recede.server.quat import mul as _quat_mul
 
 _FREE, _BALL = int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL)
-
-
-def _quat_log(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors ``(..., 3)`` of unit quaternions ``(..., 4)`` (shortest rotation)."""
-    q = np.where(q[..., :1] < 0.0, -q, q)
-    v = q[..., 1:]
-    s = np.linalg.norm(v, axis=-1)
-    angle = 2.0 * np.arctan2(s, q[..., 0])
-    scale = np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
-    return v * scale[..., None]
 
 
 class DofPerturbation:

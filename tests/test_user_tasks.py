@@ -5,7 +5,6 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import pytest
@@ -221,5 +220,5 @@ def test_guide_example_is_in_the_readme():
     assert "## Write your own task" in readme
     for name in ("robot.xml", "task.xml", "residual.py"):
         assert f"examples/tasks/reacher/{name}" in readme
-    body = textwrap.dedent((EXAMPLES / "reacher" / "residual.py").read_text())
+    body = (EXAMPLES / "reacher" / "residual.py").read_text()
     assert "class Reacher(Task)" in body
