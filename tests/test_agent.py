@@ -269,20 +269,59 @@ def test_set_planner_keeps_state_and_weights(agent):
     assert agent.planner.name == "ilqg"  # a rejected switch changes nothing
 
 
+class _IterationCounter:
+    """An agent listener that counts iterations and signals when a target count is reached."""
+
+    def __init__(self, target: int):
+        self.count, self.target, self.reached = 0, target, threading.Event()
+
+    def on_state(self, agent, state, sequence):
+        pass
+
+    def on_iteration(self, agent, stats):
+        self.count += 1
+        if self.count >= self.target:
+            self.reached.set()
+
+
+# A hang guard only: on the 2-core machine five point-mass iterations take milliseconds.
+_BACKGROUND_DEADLINE_S = 30.0
+
+
 def test_background_planning(agent):
+    counter = _IterationCounter(5)
+    agent.add_listener(counter)
     agent.start_planning()
     try:
-        deadline = time.monotonic() + 10
-        while (agent.stats is None or agent.stats.iteration < 5) and time.monotonic() < deadline:
-            agent.get_action()
-            time.sleep(0.005)
-        assert agent.stats.iteration >= 5 and agent.planning
-        assert agent.iterations_per_second > 0
+        assert counter.reached.wait(_BACKGROUND_DEADLINE_S), "no 5 background iterations"
+        assert agent.planning and agent.stats.iteration >= 5
+        assert np.all(np.isfinite(agent.get_action()))
     finally:
         agent.stop_planning()
-    count = agent.stats.iteration
-    time.sleep(0.05)
+    # stop_planning waits for the running iteration: after it, nothing runs.
+    count = counter.count
     assert agent.stats.iteration == count and not agent.planning
+    agent.get_action()
+    assert counter.count == count and agent.iterations_per_second == 0.0
+
+
+def test_background_rate_counts_the_last_second(agent, monkeypatch):
+    # The rate is the number of iterations that ended within 1 s of now: checked on a fake clock
+    # (a wall-clock check would depend on the machine's speed and load).
+    from recede.server import agent as agent_module
+
+    counter = _IterationCounter(1)
+    agent.add_listener(counter)
+    agent.start_planning()
+    try:
+        assert counter.reached.wait(_BACKGROUND_DEADLINE_S)
+    finally:
+        background = agent._background
+        agent.stop_planning()
+    now = 1000.0
+    background._times = [now - 3.0, now - 1.5, now - 0.9, now - 0.2, now - 0.01]
+    monkeypatch.setattr(agent_module.time, "perf_counter", lambda: now)
+    assert background.rate() == 3.0
 
 
 def test_update_is_atomic(agent):
@@ -304,3 +343,56 @@ def test_update_is_atomic(agent):
             agent.update(**call)
         _same_state(agent.state, before)
         assert agent.cost_weights == weights
+
+
+PLANT_STEPS = 5
+
+
+def _plant_oracle(agent, steps):
+    """The plant ``steps`` physics steps on from the agent's current state, by plain mj_step with
+    the policy's actions (no planning runs, so the policy is fixed)."""
+    data = mujoco.MjData(agent.model)
+    agent.state.to_data(data)
+    for _ in range(steps):
+        mujoco.mj_forward(agent.model, data)
+        data.ctrl[:] = agent.planner.policy.action(data.time)
+        mujoco.mj_step(agent.model, data)
+    return data
+
+
+@pytest.mark.parametrize("bad,error", [
+    (dict(mode="Fly"), NotFoundError),
+    (dict(cost_weights={"Nope": 1.0}), NotFoundError),
+    (dict(cost_weights={"Control": -1.0}), InvalidArgumentError),
+    (dict(parameters={"Goal": 5.0}), OutOfRangeError),
+    (dict(parameters={"Speed": 1.0}), NotFoundError),
+    (dict(mocap={"nobody": ([0, 0, 0], None)}), NotFoundError),
+    (dict(mocap={"goal": ([0, 0], None)}), InvalidArgumentError),
+    (dict(state={"qpos": [1.0]}), InvalidArgumentError),
+    (dict(state={"nope": [1.0]}), InvalidArgumentError),
+])
+def test_rejected_update_leaves_the_plant_as_it_was(agent, bad, error):
+    # The plant itself (not only the state snapshot) must be untouched by a rejected Update:
+    # stepping afterwards moves from the old state, with the old weights, parameters, mode and
+    # mocap poses.
+    agent.planner_step()
+    agent.set_state(qpos=[0.2, 0.1], qvel=[0.0, 0.0])
+    before = agent.state
+    weights, params, mode = agent.cost_weights, agent.task_parameters(), agent.mode
+    expected = _plant_oracle(agent, PLANT_STEPS)
+    call = dict(state={"qvel": [5.0, 5.0], "qpos": [-0.3, 0.4]}, cost_weights={"Control": 9.0},
+                parameters={"Goal": 0.1}, mode="Walk",
+                mocap={"goal": ([0.3, 0.3, 0.1], [0, 1, 0, 0])})
+    call.update(bad)
+    with pytest.raises(error):
+        agent.update(**call)
+    _same_state(agent.state, before)
+    assert agent.cost_weights == weights and agent.task_parameters() == params
+    assert agent.mode == mode
+    for _ in range(PLANT_STEPS):
+        agent.step()
+    np.testing.assert_array_equal(agent.state.qpos, expected.qpos)
+    np.testing.assert_array_equal(agent.state.qvel, expected.qvel)
+    np.testing.assert_array_equal(agent.state.mocap_pos, expected.mocap_pos)
+    np.testing.assert_array_equal(agent.state.mocap_quat, expected.mocap_quat)
+    assert agent.mode == mode and agent.config.params["Goal"] == params["Goal"]

@@ -7,6 +7,7 @@ import pytest
 
 from conftest import fd_gradient
 from recede.server.cost import (
+    RISK_NEUTRAL_TOLERANCE,
     evaluate,
     risk,
     risk_derivatives,
@@ -132,17 +133,50 @@ def test_derivatives_match_finite_differences(R):
     np.testing.assert_allclose(d.xu, H[:nx, nx:], atol=1e-4 * scale, err_msg="c_xu")
 
 
-def test_risk_derivatives_follow_the_specification_formulas():
+@pytest.mark.parametrize("R", [0.7, -0.4])
+def test_risk_derivatives_follow_the_specification_formulas(R):
+    # c_z = e^{Rl} l_z and c_zw = e^{Rl} l_zw + R e^{Rl} l_z l_w^T, for every block.
     terms, weights, nr = _terms()
     res = _LinearResidual(nr, 3, 2, seed=4)
     x, u = np.full(3, 0.1), np.full(2, -0.2)
     l = stage_cost_derivatives(terms, weights, res(x, u), res.A, res.B)
-    R = 0.7
     c = risk_derivatives(l, R)
     s = np.exp(R * l.value)
+    assert c.value == pytest.approx(np.expm1(R * l.value) / R, rel=1e-14)
     np.testing.assert_allclose(c.x, s * l.x, rtol=1e-14)
+    np.testing.assert_allclose(c.u, s * l.u, rtol=1e-14)
+    np.testing.assert_allclose(c.xx, s * l.xx + R * s * np.outer(l.x, l.x), rtol=1e-14)
     np.testing.assert_allclose(c.uu, s * l.uu + R * s * np.outer(l.u, l.u), rtol=1e-14)
     np.testing.assert_allclose(c.xu, s * l.xu + R * s * np.outer(l.x, l.u), rtol=1e-14)
+    # The outer products matter here: without them every Hessian block would be off.
+    for block, g, h in (("xx", l.x, l.x), ("uu", l.u, l.u), ("xu", l.x, l.u)):
+        assert np.abs(R * s * np.outer(g, h)).max() > 1e-3 * np.abs(getattr(c, block)).max()
+
+
+def test_risk_neutral_derivatives_are_the_stage_costs():
+    terms, weights, nr = _terms()
+    res = _LinearResidual(nr, 3, 2, seed=6)
+    l = stage_cost_derivatives(terms, weights, res(np.full(3, 0.2), np.zeros(2)), res.A, res.B)
+    below = RISK_NEUTRAL_TOLERANCE * 0.5
+    for R in (0.0, below, -below):
+        assert risk_derivatives(l, R) is l
+    # Just above the tolerance the transform is applied (and is close to the identity).
+    above = risk_derivatives(l, RISK_NEUTRAL_TOLERANCE * 2)
+    assert above is not l
+    np.testing.assert_allclose(above.x, l.x, rtol=1e-5)
+
+
+def test_stage_cost_derivatives_skip_zero_weights_exactly():
+    terms, weights, nr = _terms()
+    rng = np.random.default_rng(7)
+    r, rx, ru = rng.normal(size=nr), rng.normal(size=(nr, 3)), rng.normal(size=(nr, 2))
+    only = np.zeros_like(weights)
+    only[1] = weights[1]
+    d = stage_cost_derivatives(terms, only, r, rx, ru)
+    single = stage_cost_derivatives(terms[1:2], weights[1:2], r, rx, ru)
+    for name in ("value", "x", "u", "xx", "uu", "xu"):
+        np.testing.assert_allclose(getattr(d, name), getattr(single, name), rtol=1e-14,
+                                   err_msg=name)
 
 
 def test_derivatives_are_vectorised_over_time():

@@ -41,8 +41,23 @@ def test_node_gradient_is_exact():
     np.testing.assert_allclose(grad, fd, atol=_GRAD_TOL * np.abs(fd).max())
 
 
+# At a fixed state both derivative planners converge to the same optimum of the point task
+# (0.13643 from iLQG over per-knot actions, 0.13645 from the gradient over 10 spline nodes when
+# this test was written): the spline's optimum is within this of iLQG's.
+_SPLINE_OPTIMUM_RTOL = 1e-3
+
+
 def test_gradient_converges_at_a_fixed_state():
     agent = Agent(make_task(point_xml()), planner="gradient")
-    returns = [agent.planner_step().best_return for _ in range(20)]
+    stats = [agent.planner_step() for _ in range(20)]
+    returns = [s.best_return for s in stats]
     assert all(b <= a + 1e-12 for a, b in zip(returns, returns[1:]))
     assert returns[-1] == pytest.approx(returns[-2], rel=1e-5)
+    # Oracle: iLQG's converged return at the same state. The planner must actually get there
+    # from the zero plan's return (about 60 % higher), not merely stay put.
+    oracle = Agent(make_task(point_xml()), planner="ilqg")
+    optimum = [oracle.planner_step() for _ in range(30)][-1].best_return
+    assert stats[0].nominal_return > 1.5 * optimum
+    assert returns[-1] == pytest.approx(optimum, rel=_SPLINE_OPTIMUM_RTOL)
+    assert returns[-1] >= optimum * (1 - 1e-9)  # the spline is a subset of iLQG's plans
+    assert sum(s.winner != len(agent.planner._steps) - 1 for s in stats) > 0  # it stepped

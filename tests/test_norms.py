@@ -13,6 +13,9 @@ from recede.server.norms import NORM_PARAMETER_COUNT, NormType, norm_derivatives
 _FD_STEP = 1e-6
 _GRAD_TOL = 1e-6
 _HESS_TOL = 1e-5
+# At r = 0 the floor on squared norms (1e-15) leaves l22 with q = 4 a curvature of 1e-15 / p^3
+# (8e-12 at p = 0.05) where the exact value is 0; anything this small is the floor, not a bug.
+_ZERO_TOL = 1e-10
 
 PARAMS = {
     NormType.NULL: (),
@@ -25,10 +28,38 @@ PARAMS = {
     NormType.SMOOTH_ABS2: (0.1, 2.0),
     NormType.RECTIFY: (0.1,),
 }
-# Extra parameter sets that exercise the non-trivial exponents.
-EXTRA = [(NormType.L22, (0.05, 4.0)), (NormType.SMOOTH_ABS2, (0.2, 4.0)), (NormType.POWER, (2.5,))]
+# Extra parameter sets that exercise the non-trivial exponents, including those below 2 (where
+# the Hessian is unbounded at a zero entry) and between 2 and 3.
+EXTRA = [(NormType.L22, (0.05, 4.0)), (NormType.SMOOTH_ABS2, (0.2, 4.0)), (NormType.POWER, (2.5,)),
+         (NormType.POWER, (1.5,)), (NormType.L22, (0.1, 1.5)), (NormType.SMOOTH_ABS2, (0.1, 1.5)),
+         (NormType.POWER, (2.0,)), (NormType.SMOOTH_ABS2, (0.2, 2.0))]
 CASES = [(n, p) for n, p in PARAMS.items()] + EXTRA
 POINTS = [[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [1.0, 1.0], [-1.0, -1.0], [0.3, -0.7]]
+
+
+def _smooth_at(norm, params, point) -> bool:
+    """Whether finite differences of the gradient can check the Hessian at ``point``.
+
+    Entrywise powers ``|r_i|^p`` (power, smooth_abs2 with exponent ``q``) have a Hessian that is
+    unbounded (exponent < 2) or only Hoelder-continuous (2 < exponent < 3) at a zero entry, and
+    l22 likewise at ``r = 0``; central differences are then off by ``step^(exponent-2)``, so
+    those points are checked against exact values in ``test_exact_values_at_zero`` instead.
+    """
+    if norm is NormType.POWER:
+        exponent, entrywise = params[0], True
+    elif norm is NormType.SMOOTH_ABS2:
+        exponent, entrywise = params[1], True
+    elif norm is NormType.L22:
+        exponent, entrywise = params[1], False
+    else:
+        return True
+    if exponent == 2.0 or exponent >= 3.0:
+        return True
+    zero = np.any(np.asarray(point) == 0.0) if entrywise else np.all(np.asarray(point) == 0.0)
+    return not zero
+
+
+FD_CASES = [(n, p, x) for n, p in CASES for x in POINTS if _smooth_at(n, p, x)]
 
 
 def _fd_gradient(f, r):
@@ -41,12 +72,9 @@ def test_parameter_counts_cover_every_norm():
         assert len(params) == NORM_PARAMETER_COUNT[norm]
 
 
-@pytest.mark.parametrize("norm,params", CASES, ids=lambda c: str(c))
-@pytest.mark.parametrize("point", POINTS)
+@pytest.mark.parametrize("norm,params,point", FD_CASES, ids=lambda c: str(c))
 def test_gradient_and_hessian_match_finite_differences(norm, params, point):
     r = np.array(point[:1] if norm is NormType.NULL else point)
-    if norm in (NormType.POWER,) and np.any(r == 0) and params[0] < 3:
-        pytest.skip("the power norm's Hessian is not differentiable at 0 for p < 3")
     d = norm_derivatives(norm, r, params)
     value = lambda x: float(norm_value(norm, x, params))  # noqa: E731
     grad = lambda x: norm_derivatives(norm, x, params).gradient  # noqa: E731
@@ -58,6 +86,63 @@ def test_gradient_and_hessian_match_finite_differences(norm, params, point):
     scale = max(1.0, np.abs(d.hessian).max())
     np.testing.assert_allclose(d.hessian, fd_hessian, atol=_HESS_TOL * scale,
                                err_msg=f"Hessian of {norm.name}")
+    if d.diagonal is not None:
+        np.testing.assert_array_equal(d.hessian, np.diag(d.diagonal), err_msg="diagonal")
+
+
+# Exact value, gradient and Hessian diagonal at r = (0, 0), derived by hand from each definition.
+# Where the true Hessian is unbounded (exponent < 2) the norm reports 0 (the module's contract);
+# l2, smooth_abs, l22 and smooth_abs2 with exponent 2 have curvature 1/p; cosh has 1, softplus
+# sigma'(0) / p = 1 / (4 p); exponents above 2 have none.
+ZERO_CASES = [
+    (NormType.NULL, (), 0.0, 1.0, 0.0),
+    (NormType.QUADRATIC, (), 0.0, 0.0, 1.0),
+    (NormType.L22, (0.1, 2.0), 0.0, 0.0, 10.0),
+    (NormType.L22, (0.05, 4.0), 0.0, 0.0, 0.0),
+    (NormType.L22, (0.1, 1.5), 0.0, 0.0, 0.0),
+    (NormType.L2, (0.1,), 0.0, 0.0, 10.0),
+    (NormType.COSH, (0.3,), 0.0, 0.0, 1.0),
+    (NormType.POWER, (3.0,), 0.0, 0.0, 0.0),
+    (NormType.POWER, (2.5,), 0.0, 0.0, 0.0),
+    (NormType.POWER, (2.0,), 0.0, 0.0, 2.0),
+    (NormType.POWER, (1.5,), 0.0, 0.0, 0.0),
+    (NormType.SMOOTH_ABS, (0.1,), 0.0, 0.0, 10.0),
+    (NormType.SMOOTH_ABS2, (0.2, 2.0), 0.0, 0.0, 5.0),
+    (NormType.SMOOTH_ABS2, (0.2, 4.0), 0.0, 0.0, 0.0),
+    (NormType.SMOOTH_ABS2, (0.1, 1.5), 0.0, 0.0, 0.0),
+    (NormType.RECTIFY, (0.1,), 2 * 0.1 * np.log(2.0), 0.5, 2.5),
+]
+
+
+@pytest.mark.parametrize("norm,params,value,gradient,curvature", ZERO_CASES,
+                         ids=lambda c: str(c))
+def test_exact_values_at_zero(norm, params, value, gradient, curvature):
+    n = 1 if norm is NormType.NULL else 2
+    d = norm_derivatives(norm, np.zeros(n), params)
+    assert np.all(np.isfinite(d.hessian))
+    np.testing.assert_allclose(d.value, value, atol=_ZERO_TOL, err_msg="value")
+    np.testing.assert_allclose(d.gradient, np.full(n, gradient), atol=_ZERO_TOL, err_msg="gradient")
+    np.testing.assert_allclose(d.hessian, curvature * np.eye(n), atol=_ZERO_TOL, err_msg="Hessian")
+    # A zero entry next to a non-zero one: entrywise norms keep the same curvature there.
+    if norm in (NormType.POWER, NormType.SMOOTH_ABS2):
+        d = norm_derivatives(norm, np.array([0.0, 0.7]), params)
+        assert d.gradient[0] == 0.0 and d.hessian[0, 0] == pytest.approx(curvature, abs=_ZERO_TOL)
+        assert d.hessian[0, 1] == 0.0 and np.isfinite(d.hessian).all()
+
+
+def test_unbounded_curvature_is_large_near_zero():
+    # Exponents below 2: the curvature grows without bound as an entry goes to 0, which is why
+    # the reported 0 at exactly 0 is a convention, not a limit. Checked against the formula.
+    for norm, params, q in [(NormType.POWER, (1.5,), 1.5), (NormType.SMOOTH_ABS2, (0.1, 1.5), 1.5)]:
+        x = 1e-8
+        d = norm_derivatives(norm, np.array([x]), params)
+        if norm is NormType.POWER:
+            expected = q * (q - 1) * x ** (q - 2)
+        else:
+            p = params[0]
+            e = x**q + p**q
+            expected = (q - 1) * e ** (1 / q) * x ** (q - 2) / e * (1 - x**q / e)
+        assert d.hessian[0, 0] == pytest.approx(expected, rel=1e-9) and expected > 1e3
 
 
 def test_values_match_definitions():

@@ -159,3 +159,60 @@ def test_derivative_planners_reach_the_goal_from_rest(planner):
             agent.step()
         distances.append(np.linalg.norm(agent.state.qpos - goal))
     assert max(distances[-10:]) < 0.01
+
+
+# Settings that leave a planner few candidates, so the only non-nominal step it tries is often
+# worse than the nominal (iLQG with one rollout tries the full step alone; the gradient planner
+# tries alpha = 1 and alpha = 0). A planner that published a worse candidate shows up here.
+FEW_CANDIDATES = {
+    "sampling": {"sampling_trajectories": 2},
+    "gradient": {"gradient_trajectories": 2},
+    "ilqg": {"ilqg_num_rollouts": 1},
+}
+
+
+@pytest.mark.parametrize("task", ["particle", "acrobot"])
+@pytest.mark.parametrize("planner", NAMES)
+def test_published_return_never_exceeds_the_nominal(planner, task):
+    assert set(FEW_CANDIDATES) == set(PLANNERS), "add the new planner to FEW_CANDIDATES"
+    for settings in (None, FEW_CANDIDATES[planner]):
+        agent = Agent(task, planner=planner, seed=3, nthread=0, settings=settings)
+        kept_nominal = 0
+        for _ in range(20):
+            stats = agent.planner_step()
+            assert np.isfinite(stats.nominal_return)
+            assert stats.best_return <= stats.nominal_return, (settings, stats)
+            assert stats.improvement == stats.nominal_return - stats.best_return
+            traj = agent.best_trajectory()
+            assert traj.total_return == stats.best_return
+            kept_nominal += stats.best_return == stats.nominal_return
+            for _ in range(3):
+                agent.step()  # a moving start state: the nominal is a resampled plan
+    if planner == "ilqg" and task == "acrobot":
+        # The full iLQG step alone is sometimes worse on the acrobot: the case this test is for.
+        assert kept_nominal > 0
+
+
+@pytest.mark.parametrize("planner", NAMES)
+def test_published_trajectory_is_the_plans_rollout(planner):
+    # Oracle: a plain mj_step loop from the start state with the trajectory's actions reproduces
+    # the trajectory's states, and the task scores it to the published return.
+    import mujoco
+
+    agent = _agent(planner)
+    for _ in range(3):
+        agent.planner_step()
+    traj = agent.best_trajectory()
+    model = agent.planning_model
+    data = mujoco.MjData(model)
+    start = agent.state
+    data.time, data.qpos[:], data.qvel[:] = start.time, start.qpos, start.qvel
+    data.mocap_pos[:], data.mocap_quat[:] = start.mocap_pos, start.mocap_quat
+    nq, nv = model.nq, model.nv
+    states = [np.concatenate([data.qpos, data.qvel, data.act])]
+    for u in traj.actions:
+        data.ctrl[:] = u
+        mujoco.mj_step(model, data)
+        states.append(np.concatenate([data.qpos, data.qvel, data.act]))
+    np.testing.assert_allclose(np.array(states), traj.states, rtol=0, atol=1e-12)
+    assert traj.states.shape[1] == nq + nv + model.na

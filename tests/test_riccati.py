@@ -97,3 +97,108 @@ def test_state_control_regularisation(kind):
                        regularization=kind)
     assert bp.k[1, 0] == pytest.approx(-1.0 / 3.0, abs=_EXACT)
     assert bp.K[1, 0, 0] == pytest.approx(-2.0 / 3.0, abs=_EXACT)
+
+
+# The random problem's optimum is one linear solve; the recursion must match it to round-off.
+_LQ_TOL = 1e-9
+
+
+def _random_lq(seed: int, T: int = 6, nx: int = 3, nu: int = 2):
+    """A random time-varying LQ problem with cross terms and terminal action costs.
+
+    Knot ``t`` costs ``l_t = g_t^T (dx, du) + 1/2 (dx, du)^T H_t (dx, du)`` with ``H_t`` positive
+    definite (so the problem is convex and the optimum unique); the terminal knot acts with the
+    last action, ``du_{T-1} = du_{T-2}``, as the planners' trajectories do.
+    """
+    rng = np.random.default_rng(seed)
+    A = np.eye(nx) + 0.3 * rng.normal(size=(T - 1, nx, nx))
+    B = 0.5 * rng.normal(size=(T - 1, nx, nu))
+    nz = nx + nu
+    H = []
+    for _ in range(T):
+        L = rng.normal(size=(nz, nz))
+        H.append(L @ L.T + 0.5 * np.eye(nz))
+    H = np.array(H)
+    g = rng.normal(size=(T, nz))
+    cost = CostDerivatives(
+        value=np.zeros(T), x=g[:, :nx].copy(), u=g[:, nx:].copy(), xx=H[:, :nx, :nx].copy(),
+        uu=H[:, nx:, nx:].copy(), xu=H[:, :nx, nx:].copy())
+    return A, B, cost
+
+
+def _lq_optimum(A, B, cost, dx0):
+    """Brute force: the optimal action changes as one stacked least-squares solve.
+
+    Every state change is linear in the initial change and the actions,
+    ``dx_t = P_t dx0 + M_t v`` with ``v = (du_0, ..., du_{T-2})``; substituting gives the total
+    cost as a quadratic in ``v``.
+
+    Returns:
+        ``(v, value)``: ``(T-1, nu)`` optimal actions and the optimal total cost change.
+    """
+    T, nx, nu = cost.x.shape[0], A.shape[1], B.shape[2]
+    n = (T - 1) * nu
+    P, M = np.eye(nx), np.zeros((nx, n))
+    H, g, c0 = np.zeros((n, n)), np.zeros(n), 0.0
+    for t in range(T):
+        S = np.zeros((nu, n))  # du_t = S v
+        k = min(t, T - 2)
+        S[:, k * nu:(k + 1) * nu] = np.eye(nu)
+        x0 = P @ dx0  # dx_t = x0 + M v
+        Z = np.vstack([M, S])  # (dx_t, du_t) = (x0, 0) + Z v
+        z0 = np.concatenate([x0, np.zeros(nu)])
+        Ht = np.block([[cost.xx[t], cost.xu[t]], [cost.xu[t].T, cost.uu[t]]])
+        gt = np.concatenate([cost.x[t], cost.u[t]])
+        H += Z.T @ Ht @ Z
+        g += Z.T @ (gt + Ht @ z0)
+        c0 += gt @ z0 + 0.5 * z0 @ Ht @ z0
+        if t < T - 1:
+            P, M = A[t] @ P, A[t] @ M + B[t] @ S
+    v = np.linalg.solve(H, -g)
+    return v.reshape(T - 1, nu), c0 + g @ v + 0.5 * v @ H @ v
+
+
+@pytest.mark.parametrize("limits", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_backward_pass_is_the_exact_lq_optimum(seed, limits):
+    A, B, cost = _random_lq(seed)
+    T, nx, nu = cost.x.shape[0], A.shape[1], B.shape[2]
+    wide = np.full(nu, 1e6)  # bounds that never bind: the box-QP path must agree
+    bp = backward_pass(A, B, cost, np.zeros((T - 1, nu)), -wide, wide, mu=0.0,
+                       regularization=Regularization.NONE, limits=limits)
+    assert bp is not None
+    # From dx0 = 0 the policy du_t = k_t + K_t dx_t rolled forward is the optimum, and the
+    # expected change (alpha = 1) is the optimal cost change.
+    v, value = _lq_optimum(A, B, cost, np.zeros(nx))
+    dx, got = np.zeros(nx), []
+    for t in range(T - 1):
+        du = bp.k[t] + bp.K[t] @ dx
+        got.append(du)
+        dx = A[t] @ dx + B[t] @ du
+    np.testing.assert_allclose(np.array(got), v, atol=_LQ_TOL)
+    assert bp.expected.sum() == pytest.approx(value, abs=_LQ_TOL)
+    # From a perturbed start the same policy (with its gains) is again optimal: this checks K.
+    dx0 = np.random.default_rng(seed + 100).normal(size=nx)
+    v, value = _lq_optimum(A, B, cost, dx0)
+    dx, got = dx0.copy(), []
+    for t in range(T - 1):
+        du = bp.k[t] + bp.K[t] @ dx
+        got.append(du)
+        dx = A[t] @ dx + B[t] @ du
+    np.testing.assert_allclose(np.array(got), v, atol=_LQ_TOL)
+    # The value function at the first knot: V(dx0) - V(0) = Vx dx0 + 1/2 dx0 Vxx dx0.
+    _, value0 = _lq_optimum(A, B, cost, np.zeros(nx))
+    assert bp.Vx @ dx0 + 0.5 * dx0 @ bp.Vxx @ dx0 == pytest.approx(value - value0, abs=_LQ_TOL)
+
+
+def test_terminal_action_terms_matter_in_the_oracle():
+    # Guard on the oracle itself: dropping the terminal knot's action gradient and Hessian
+    # changes the optimum, so the test above can tell whether the recursion uses them.
+    A, B, cost = _random_lq(0)
+    T = cost.x.shape[0]
+    v, _ = _lq_optimum(A, B, cost, np.zeros(A.shape[1]))
+    u, uu, xu = cost.u.copy(), cost.uu.copy(), cost.xu.copy()
+    u[-1], uu[-1], xu[-1] = 0.0, 0.0, 0.0
+    stripped = CostDerivatives(cost.value, cost.x, u, cost.xx, uu, xu)
+    w, _ = _lq_optimum(A, B, stripped, np.zeros(A.shape[1]))
+    assert np.abs(v[T - 2] - w[T - 2]).max() > 1e-2

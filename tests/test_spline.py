@@ -7,6 +7,7 @@ import pytest
 
 from recede.server.spline import (
     Interpolation,
+    KnotSchedule,
     SplinePolicy,
     interpolation_matrix,
     node_times,
@@ -102,3 +103,58 @@ def test_scalar_action_is_exactly_the_vectorised_one(kind):
                                   policy.actions(query))
     single = SplinePolicy([0.5], [[0.2, 3.0, -3.0]], kind, np.full(3, -1.5), np.full(3, 1.5))
     np.testing.assert_array_equal(single.action(0.0), [0.2, 1.5, -1.5])
+
+
+@pytest.mark.parametrize("kind", ALL)
+def test_policy_actions_equal_the_interpolation_matrix(kind):
+    # Two independent paths to the same numbers: the policy's own arithmetic (what GetAction and
+    # the planners' resampling use) and the matrix W (what the gradient planner differentiates).
+    rng = np.random.default_rng(11)
+    t = np.cumsum(rng.uniform(0.1, 0.5, size=6))
+    values = rng.standard_normal((6, 2))
+    wide = np.full(2, 1e3)  # no clamping, so the comparison sees the interpolation itself
+    policy = SplinePolicy(t, values, kind, -wide, wide)
+    query = np.concatenate([np.linspace(t[0] - 0.3, t[-1] + 0.3, 97), t])
+    expected = interpolation_matrix(t, query, kind) @ values
+    np.testing.assert_allclose(policy.actions(query), expected, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose([policy.action(q) for q in query], expected, rtol=1e-13,
+                               atol=1e-13)
+
+
+def test_cubic_policy_hand_values():
+    # Nodes (0, 0), (1, 1), (3, 0): slopes m = (1, (1 - 0.5) / 2, -0.5) = (1, 0.25, -0.5).
+    # At s = 1/2 of the first segment (span 1): h00 = 1/2, h10 = 1/8, h01 = 1/2, h11 = -1/8, so
+    # p = 0 + 1/8 * 1 + 1/2 * 1 - 1/8 * 0.25 = 0.59375. Second segment (span 2) at s = 1/2:
+    # p = 1/2 * 1 + 1/8 * 2 * 0.25 + 0 - 1/8 * 2 * (-0.5) = 0.6875. Without the slope terms both
+    # would be 0.5 (the linear midpoint).
+    policy = SplinePolicy([0.0, 1.0, 3.0], [[0.0], [1.0], [0.0]], Interpolation.CUBIC,
+                          np.array([-5.0]), np.array([5.0]))
+    np.testing.assert_allclose(policy.actions(np.array([0.5, 2.0]))[:, 0], [0.59375, 0.6875],
+                               atol=1e-15)
+    assert policy.action(0.5)[0] == pytest.approx(0.59375, abs=1e-15)
+    assert policy.action(2.0)[0] == pytest.approx(0.6875, abs=1e-15)
+    # At s = 1/4 of the first segment: h00 = 27/32, h10 = 9/64, h01 = 5/32, h11 = -3/64.
+    expected = 9 / 64 * 1 + 5 / 32 * 1 - 3 / 64 * 0.25
+    assert policy.action(0.25)[0] == pytest.approx(expected, abs=1e-15)
+    np.testing.assert_allclose(policy.actions(np.array([0.25]))[:, 0], [expected], atol=1e-15)
+
+
+def test_linear_and_zero_policy_hand_values():
+    lo, hi = np.array([-5.0]), np.array([5.0])
+    linear = SplinePolicy([0.0, 1.0, 3.0], [[0.0], [1.0], [0.0]], Interpolation.LINEAR, lo, hi)
+    np.testing.assert_allclose(linear.actions(np.array([0.25, 2.0, 2.5]))[:, 0],
+                               [0.25, 0.5, 0.25], atol=1e-15)
+    assert linear.action(2.5)[0] == pytest.approx(0.25, abs=1e-15)
+    zero = SplinePolicy([0.0, 1.0, 3.0], [[0.0], [1.0], [2.0]], Interpolation.ZERO, lo, hi)
+    np.testing.assert_array_equal(zero.actions(np.array([-1.0, 0.5, 1.0, 2.9, 3.0, 9.0]))[:, 0],
+                                  [0.0, 0.0, 1.0, 1.0, 2.0, 2.0])
+    assert [zero.action(q)[0] for q in (-1.0, 0.5, 1.0, 2.9, 3.0, 9.0)] == [0, 0, 1, 1, 2, 2]
+
+
+def test_knot_schedule_actions():
+    # Linear nodes at 0, 0.5, 1 over 5 knots of 0.25 s: knots 0..3 interpolate, the terminal
+    # knot repeats the last action, and everything is clamped into [-1, 1].
+    sched = KnotSchedule(1.0, 5, 0.25, 3, Interpolation.LINEAR, np.array([-1.0]), np.array([1.0]))
+    np.testing.assert_allclose(sched.node_offsets, [0.0, 0.5, 1.0])
+    values = np.array([[[0.0], [2.0], [-4.0]]])
+    np.testing.assert_allclose(sched.actions(values)[0, :, 0], [0.0, 1.0, 1.0, -1.0, -1.0])
