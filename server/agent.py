@@ -25,6 +25,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import numbers
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -485,7 +486,9 @@ class Agent:
         Returns:
             The last iteration's statistics.
         """
-        if isinstance(iterations, bool) or int(iterations) != iterations or iterations < 1:
+        whole = isinstance(iterations, numbers.Real) and not isinstance(iterations, bool) and (
+            math.isfinite(iterations) and int(iterations) == iterations)
+        if not whole or iterations < 1:
             raise InvalidArgumentError(f"iterations: expected an integer >= 1, got {iterations}")
         with self._plan_lock:
             for _ in range(int(iterations)):

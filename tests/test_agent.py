@@ -396,3 +396,17 @@ def test_rejected_update_leaves_the_plant_as_it_was(agent, bad, error):
     np.testing.assert_array_equal(agent.state.mocap_pos, expected.mocap_pos)
     np.testing.assert_array_equal(agent.state.mocap_quat, expected.mocap_quat)
     assert agent.mode == mode and agent.config.params["Goal"] == params["Goal"]
+
+
+@pytest.mark.parametrize("iterations", [0, -1, 1.5, True, float("nan")])
+def test_planner_step_rejects_bad_iteration_counts(agent, iterations):
+    with pytest.raises(InvalidArgumentError, match="iterations: expected an integer >= 1"):
+        agent.planner_step(iterations)
+    assert agent.stats is None and agent.best_trajectory() is None  # nothing ran
+
+
+def test_planner_step_runs_exactly_the_iterations_asked(agent):
+    counter = _IterationCounter(10**9)
+    agent.add_listener(counter)
+    assert agent.planner_step(3).iteration == 3 and counter.count == 3
+    assert agent.planner_step(2.0).iteration == 5 and counter.count == 5
