@@ -128,7 +128,7 @@ def _varint(n: int) -> bytes:
 
 def tensor_bytes(a: np.ndarray) -> bytes:
     """The serialised :class:`Tensor` of an array (as ``tensor(a).SerializeToString()``)."""
-    a = np.ascontiguousarray(a, dtype="<f8")
+    a = np.require(a, dtype="<f8", requirements="C")  # keeps 0-d arrays 0-d, as tensor() does
     out = b""
     if a.size:
         raw = a.tobytes()
