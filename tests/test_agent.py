@@ -9,8 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from conftest import make_task, point_xml
-from recede.server.agent import Agent
+from conftest import PointTask, make_task, point_xml
+from recede.server.agent import _MAX_AVERAGING_STEPS, Agent
 from recede.server.errors import InvalidArgumentError, NotFoundError, OutOfRangeError
 
 PARAMS = """
@@ -410,3 +410,97 @@ def test_planner_step_runs_exactly_the_iterations_asked(agent):
     agent.add_listener(counter)
     assert agent.planner_step(3).iteration == 3 and counter.count == 3
     assert agent.planner_step(2.0).iteration == 5 and counter.count == 5
+
+
+def test_task_risk_setting():
+    agent = Agent(make_task(point_xml()), nthread=0, settings={"task_risk": 0.5})
+    assert agent.config.risk == 0.5 and agent.planner_settings()["task_risk"] == (0.5,)
+    for bad in ([0.1, 0.2], [float("nan")]):
+        with pytest.raises(InvalidArgumentError, match="setting 'task_risk' takes one finite"):
+            Agent(make_task(point_xml()), nthread=0, settings={"task_risk": bad})
+    with pytest.raises(InvalidArgumentError, match="unknown setting 'residual_Goal'"):
+        Agent(make_task(point_xml()), nthread=0, settings={"residual_Goal": 1.0})
+
+
+def test_set_planner_keeps_background_planning(agent):
+    counter = _IterationCounter(3)
+    agent.start_planning()
+    try:
+        agent.set_planner("gradient")
+        agent.add_listener(counter)
+        assert agent.planning and agent.planner.name == "gradient"
+        assert counter.reached.wait(_BACKGROUND_DEADLINE_S)
+    finally:
+        agent.stop_planning()
+
+
+def test_state_sequence_counts_every_change(agent):
+    state, seq = agent.versioned_state
+    assert state is agent.state and seq == agent.sequence
+    agent.set_state(qvel=[0.1, 0.0])
+    agent.step()
+    agent.update(cost_weights={"Control": 1.0})
+    agent.reset()
+    assert agent.sequence == seq + 4
+    assert agent.versioned_state == (agent.state, seq + 4)
+
+
+def test_a_failing_listener_breaks_nothing(agent, caplog):
+    class Broken:
+        def on_state(self, agent, state, sequence):
+            raise RuntimeError("listener bug")
+
+        def on_iteration(self, agent, stats):
+            raise RuntimeError("listener bug")
+
+    counter = _IterationCounter(10**9)
+    agent.add_listener(Broken())
+    agent.add_listener(counter)
+    agent.set_state(qvel=[0.2, 0.0])
+    assert agent.planner_step().iteration == 1 and counter.count == 1  # later listeners still run
+    assert "listener bug" in caplog.text
+    agent.remove_listener(counter)
+    agent.planner_step()
+    assert counter.count == 1
+
+
+def test_reset_without_a_home_keyframe_starts_from_the_model_defaults():
+    xml = point_xml().replace('<keyframe><key name="home" qpos="0.05 -0.05"/></keyframe>', "")
+    agent = Agent(make_task(xml), nthread=0)
+    agent.set_state(qpos=[0.3, 0.3])
+    agent.reset()
+    np.testing.assert_array_equal(agent.state.qpos, [0.0, 0.0])
+    np.testing.assert_array_equal(agent.get_action(), [0.0, 0.0])
+
+
+def test_update_rejects_a_zero_mocap_quaternion(agent):
+    before = agent.state
+    with pytest.raises(InvalidArgumentError, match=r"mocap\['goal'\].quat: must be non-zero"):
+        agent.update(mocap={"goal": (None, [0, 0, 0, 0])})
+    _same_state(agent.state, before)
+    # Only an orientation: the position stays.
+    state = agent.update(mocap={"goal": ([], [0, 0, 0, 2])})
+    np.testing.assert_array_equal(state.mocap_pos, before.mocap_pos)
+    np.testing.assert_array_equal(state.mocap_quat, [[0, 0, 0, 1]])
+
+
+def test_transition_can_change_the_mode():
+    class Switches(PointTask):
+        def transition(self, model, data, params, rng):
+            return 2 if data.time > 0.015 else params.mode_index
+
+    agent = Agent(make_task(point_xml(custom=PARAMS), Switches), nthread=0)
+    agent.step()
+    agent.step()
+    assert agent.mode == "Stand"
+    agent.step()  # the transition runs before the step, at t = 0.02
+    assert agent.mode == "Run" and agent.config.params.mode_index == 2
+
+
+def test_get_action_argument_checks(agent):
+    with pytest.raises(InvalidArgumentError, match="time: must be finite, got nan"):
+        agent.get_action(time=float("nan"))
+    dt = agent.model.opt.timestep
+    with pytest.raises(InvalidArgumentError, match="averaging_duration: at most"):
+        agent.get_action(averaging_duration=(_MAX_AVERAGING_STEPS + 1) * dt)
+    agent.get_action(averaging_duration=_MAX_AVERAGING_STEPS * dt)  # the bound itself is allowed
