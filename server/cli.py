@@ -70,8 +70,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     if args.server:
         return _demo_remote(args)
-    if args.zenoh is not None or args.zenoh_config:
-        print("recede: --zenoh and --zenoh-config need --server ADDRESS", file=sys.stderr)
+    remote_only = [flag for flag, given in (
+        ("--zenoh", args.zenoh is not None), ("--zenoh-config", bool(args.zenoh_config)),
+        ("--background", args.background), ("--realtime", args.realtime)) if given]
+    if remote_only:
+        # A local demo is synchronous (see the README): these would be silently ignored.
+        verb = "needs" if len(remote_only) == 1 else "need"
+        print(f"recede: {' and '.join(remote_only)} {verb} --server ADDRESS", file=sys.stderr)
         return 2
     agent = Agent(args.task, planner=args.planner, settings=_parse_set(args.set), seed=args.seed)
     with agent:

@@ -180,6 +180,11 @@ class Success:
     success: bool
     reason: str
 
+    def __post_init__(self):
+        # Criteria are usually numpy comparisons: keep the verdict a plain bool for callers
+        # (JSON output, ``is True``).
+        object.__setattr__(self, "success", bool(self.success))
+
 
 class Task:
     """Base class of tasks. See the module docstring for what a subclass provides.

@@ -29,9 +29,21 @@ def test_demo_writes_json_and_plot(tmp_path, capsys):
         assert key in data
     assert data["task"] == "particle" and data["planner"] == "sampling"
     assert data["sim_time"] == pytest.approx(1.5)
-    assert code == (0 if data["success"] else 1)
+    # Seeded and synchronous, so deterministic: 1.5 s reaches the first goal (at about 1 s).
+    assert data["success"] is True and code == 0
     assert "real-time factor" in report.out and "planner iteration(s)" in report.out
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_demo_that_fails_its_criterion_exits_1(tmp_path, capsys):
+    # 0.3 s is too short for the particle to reach its goal at all (the force limit bounds it;
+    # see tests/test_cli_options.py::test_particle_cannot_succeed_that_fast).
+    out_json = tmp_path / "run.json"
+    code = main(["demo", "particle", "--duration", "0.3", "--json", str(out_json)])
+    assert code == 1
+    data = json.loads(out_json.read_text())
+    assert data["success"] is False and data["success_reason"]
+    assert "success: NO - reached 0 goal(s)" in capsys.readouterr().out
 
 
 def test_demo_settings_and_errors(capsys):

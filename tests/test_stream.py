@@ -236,8 +236,11 @@ def test_recede_watch_shows_rates_and_latest_values(remote):
     assert f"test/{agent.agent_id}  [alive]" in last
     for stream in ("plan", "stats", "costs", "traces", "action"):
         line = next(x for x in last.splitlines() if x.strip().startswith(stream))
-        rate = float(line.split()[1])
-        assert rate > 1.0, line
+        # Every stream was seen (its latest value is shown); its rate is a number. How high the
+        # rate is belongs to the stream benchmark, not here.
+        fields = line.split()
+        assert float(fields[1]) >= 0.0 and fields[2] == "Hz", line
+        assert fields[3] != "-", line
     assert "101 knots over 1.000 s" in last
 
 
@@ -250,9 +253,11 @@ def test_watch_rejects_unknown_streams():
 def test_demo_over_zenoh_closes_the_loop(remote):
     out = subprocess.run(
         [sys.executable, "-m", "recede.server.cli", "demo", "particle", "--server",
-         remote.address, "--zenoh", "--duration", "0.5"],
+         remote.address, "--zenoh", "--duration", "0.3"],
         capture_output=True, text=True, timeout=120)
-    assert out.returncode in (0, 1), out.stderr  # 1: the success criterion (short run)
+    # 1: the loop ran and the criterion failed, certainly: 0.3 s is too short to reach the goal
+    # (tests/test_cli_options.py::test_particle_cannot_succeed_that_fast); 2 would be an error.
+    assert out.returncode == 1, out.stderr
     assert "states and actions over Zenoh (test)" in out.stderr
     assert "zenoh state-in to action-out: p50" in out.stderr
     assert "sim time" in out.stdout

@@ -175,7 +175,9 @@ def test_serve_and_demo_take_tasks_paths():
     demo = subprocess.run([sys.executable, "-m", "recede.server.cli", "demo", "reacher",
                            "--tasks", str(EXAMPLES / "reacher"), "--duration", "0.5"],
                           capture_output=True, text=True, timeout=TIMEOUT)
-    assert demo.returncode in (0, 1) and "task reacher" in demo.stdout, demo.stderr
+    # Seeded and synchronous: 0.5 s reaches no target (the criterion wants 2), so exit 1.
+    assert demo.returncode == 1 and "task reacher" in demo.stdout, demo.stderr
+    assert "success: NO - reached 0 target(s)" in demo.stdout
     missing = subprocess.run([sys.executable, "-m", "recede.server.cli", "demo", "reacher",
                               "--tasks", "/nonexistent/place"], capture_output=True, text=True,
                              timeout=TIMEOUT)
@@ -197,7 +199,9 @@ def test_bench_tasks_writes_its_section(tmp_path):
                           "--tasks", "particle", str(EXAMPLES / "reacher"), "--duration", "0.3",
                           "--output", str(report), "--json", str(tmp_path / "tasks.json")],
                          capture_output=True, text=True, timeout=TIMEOUT)
-    assert out.returncode in (0, 1), out.stderr
+    # 1: a task failed its criterion, certainly: particle cannot reach its goal in 0.3 s
+    # (tests/test_cli_options.py::test_particle_cannot_succeed_that_fast).
+    assert out.returncode == 1, out.stderr
     text = report.read_text()
     assert "kept text" in text and "| particle | sampling |" in text and "| reacher |" in text
     assert "Machine:" in text
@@ -205,7 +209,7 @@ def test_bench_tasks_writes_its_section(tmp_path):
                             "--tasks", "particle", "--duration", "0.3", "--output", str(report),
                             "--json", str(tmp_path / "tasks.json")],
                            capture_output=True, text=True, timeout=TIMEOUT)
-    assert again.returncode in (0, 1)
+    assert again.returncode == 1, again.stderr  # particle alone, as short: fails again
     text = report.read_text()
     assert text.count("recede bench tasks: begin") == 1  # replaced, not appended
     assert "| reacher |" in text  # a partial run keeps the other tasks' rows

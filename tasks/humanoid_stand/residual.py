@@ -28,14 +28,14 @@ def balance_error(com: np.ndarray, com_vel: np.ndarray, left: np.ndarray,
     return (com[..., :2] + CAPTURE_TIME * com_vel[..., :2]) - 0.5 * (left[..., :2] + right[..., :2])
 
 
-def site_heights(model: mujoco.MjModel, qpos: np.ndarray, site: int) -> np.ndarray:
-    """``(N,)`` a site's height at each logged configuration (forward kinematics)."""
+def site_heights(model: mujoco.MjModel, qpos: np.ndarray, sites: list[int]) -> np.ndarray:
+    """``(N, len(sites))`` the sites' heights at each logged configuration (forward kinematics)."""
     data = mujoco.MjData(model)
-    out = np.empty(len(qpos))
+    out = np.empty((len(qpos), len(sites)))
     for k, q in enumerate(qpos):  # judging a finished run, not planning: a loop is fine
         data.qpos[:] = q
         mujoco.mj_kinematics(model, data)
-        out[k] = data.site_xpos[site, 2]
+        out[k] = data.site_xpos[sites, 2]
     return out
 
 
@@ -54,6 +54,7 @@ class HumanoidStand(Task):
             "torso_subtreelinvel")
         self._joints = slice(self.joint_qvel("abdomen_z"), model.nv)  # the 21 hinges
         self._head_site = self.site("head")
+        self._foot_sites = [self.site("left_foot"), self.site("right_foot")]
 
     def residual(self, rollout: Rollout, params: Mapping[str, float]) -> np.ndarray:
         B, T = rollout.shape
@@ -70,9 +71,10 @@ class HumanoidStand(Task):
         return r
 
     def success(self, log: ClosedLoopLog) -> Success:
-        heights = site_heights(self.model, log.qpos, self._head_site)
+        heights = site_heights(self.model, log.qpos, [self._head_site, *self._foot_sites])
+        head = heights[:, 0]
+        above = head[-1] - heights[-1, 1:].mean()  # the Height term's quantity, at the end
         goal = float(log.parameters["Height Goal"])
-        final = heights[-1]
-        ok = heights.min() > _MIN_HEAD_M and abs(final - goal) < _HEIGHT_TOLERANCE + 0.03
-        return Success(ok, f"lowest head {heights.min():.2f} m (> {_MIN_HEAD_M}); final head "
-                       f"{final:.2f} m (goal {goal:g} +- {_HEIGHT_TOLERANCE} above the feet)")
+        ok = head.min() > _MIN_HEAD_M and abs(above - goal) < _HEIGHT_TOLERANCE
+        return Success(ok, f"lowest head {head.min():.2f} m (> {_MIN_HEAD_M}); final head "
+                       f"{above:.2f} m above the feet (goal {goal:g} +- {_HEIGHT_TOLERANCE})")
