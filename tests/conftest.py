@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -92,3 +95,36 @@ def make_task(xml: str, cls: type[Task] = PointTask) -> Task:
 def point_task() -> Task:
     """The point task."""
     return make_task(point_xml())
+
+
+# -- waiting on a condition ----------------------------------------------------------------------
+
+
+def wait_until(predicate: Callable[[], object], timeout: float, what: str,
+               interval: float = 0.01) -> object:
+    """Polls ``predicate`` until it returns something truthy, or fails the test at a deadline.
+
+    Tests wait on a condition with a wall-clock deadline rather than a count of polls: how many
+    polls a condition needs depends on the machine's speed, a deadline does not.
+
+    Args:
+        predicate: called repeatedly; its first truthy result is returned.
+        timeout: seconds before giving up (generous: it guards against hangs, not speed).
+        what: the awaited condition, for the failure message.
+        interval: seconds between polls.
+
+    Returns:
+        The predicate's first truthy result.
+
+    Raises:
+        AssertionError: the deadline passed first (naming ``what`` and the last result).
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what} "
+                                 f"(last result: {value!r})")
+        time.sleep(interval)

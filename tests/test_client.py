@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import grpc
 import numpy as np
 import pytest
+from conftest import wait_until
 
 from recede.client import Agent, AgentError
 from recede.server.serve import create_server
+
+WAIT_S = 60.0  # deadline of a wait on a condition: a hang guard, not a speed requirement
+# Residuals and states cross the wire as float64: they match a local computation up to round-off.
+VALUE_TOL = 1e-12
 
 
 @pytest.fixture(scope="module")
@@ -76,10 +83,8 @@ def test_mocap_and_planner_control(address):
         assert settings["planner"] == "ilqg" and settings["settings"]["ilqg_num_rollouts"] == (3.0,)
         agent.start_planning()
         try:
-            for _ in range(500):
-                if agent.planner_stats().iterations >= 2:
-                    break
-            assert agent.planner_stats().iterations >= 2
+            wait_until(lambda: agent.planner_stats().iterations >= 2, WAIT_S,
+                       "2 background iterations")
         finally:
             agent.stop_planning()
 
@@ -123,3 +128,83 @@ def test_remote_closed_loop_demo(address, tmp_path, capsys, background):
     data = json.loads(out.read_text())
     assert code == 0 and data["success"], data
     assert "on 127.0.0.1" in capsys.readouterr().err
+
+
+def _home(task: str):
+    """The task's ``home`` keyframe, read from its MJCF here (the oracle for Reset)."""
+    from recede.server.registry import task_definition
+
+    model = task_definition(task).load().model
+    return model.key("home")
+
+
+def test_get_residuals_follow_the_cartpole_formulas(address):
+    # Oracle: the residuals as the cartpole task documents them, from the state the server
+    # reports and the action it applied: Vertical cos(angle) - 1, Centered cart - Goal,
+    # Velocity the hinge's angular velocity, Control the action.
+    with Agent("cartpole", server_address=address, seed=4) as agent:
+        agent.set_task_parameter("Goal", 0.5)
+        agent.set_state(qpos=[0.2, 2.0], qvel=[0.3, -1.1])
+        agent.planner_step()
+        action = agent.get_action()  # the open-loop action the next step applies
+        state = agent.step()
+        residuals = agent.get_residuals()
+        assert set(residuals) == {"Vertical", "Centered", "Velocity", "Control"}  # a proto map
+        expected = {"Vertical": [np.cos(state.qpos[1]) - 1.0], "Centered": [state.qpos[0] - 0.5],
+                    "Velocity": [state.qvel[1]], "Control": action}
+        for name, value in expected.items():
+            np.testing.assert_allclose(residuals[name], value, rtol=0, atol=VALUE_TOL,
+                                       err_msg=name)
+        assert abs(action[0]) > VALUE_TOL  # else Control would pass against a missing ctrl
+
+
+def test_reset_returns_to_home_and_keeps_the_configuration(address):
+    home = _home("cartpole")
+    with Agent("cartpole", server_address=address, seed=5) as agent:
+        agent.set_task_parameter("Goal", 1.0)
+        agent.set_cost_weights({"Control": 0.25})
+        weights = agent.get_cost_weights()
+        agent.set_state(time=1.5, qpos=[0.4, 0.3], qvel=[1.0, -2.0])
+        agent.planner_step(iterations=2)
+        agent.step(steps=2)
+        state = agent.reset()
+        assert state.time == home.time
+        np.testing.assert_array_equal(state.qpos, home.qpos)
+        np.testing.assert_array_equal(state.qvel, home.qvel)
+        after = agent.get_state()
+        np.testing.assert_array_equal(after.qpos, home.qpos)
+        np.testing.assert_array_equal(after.qvel, home.qvel)
+        # The plan is cleared: no iterations, no trajectory, the keyframe's action.
+        assert agent.planner_stats().iterations == 0
+        assert agent.best_trajectory() is None
+        np.testing.assert_array_equal(agent.get_action(), home.ctrl)
+        # Weights and parameters are kept (as MJPC's Reset).
+        assert agent.get_cost_weights() == weights and weights["Control"] == 0.25
+        assert agent.get_task_parameters() == {"Goal": 1.0}
+
+
+def test_update_changes_state_mode_weights_and_parameters_together(address):
+    with Agent("quadruped_flat", server_address=address) as agent:
+        assert agent.get_all_modes() == ["Loop", "Stay"]
+        assert agent.get_mode() == "Loop"
+        start = agent.get_state()
+        qpos = np.array(start.qpos)
+        qpos[2] += 0.05  # the trunk 5 cm higher
+        target = dataclasses.replace(start, qpos=qpos)
+        state = agent.update(state=target, cost_weights={"Posture": 0.5},
+                             parameters={"Height Goal": 0.3}, mode="Stay")
+        np.testing.assert_allclose(state.qpos, qpos, rtol=0, atol=VALUE_TOL)
+        np.testing.assert_allclose(agent.get_state().qpos, qpos, rtol=0, atol=VALUE_TOL)
+        assert agent.get_mode() == "Stay"
+        weights = agent.get_cost_weights()
+        assert weights["Posture"] == 0.5
+        assert agent.get_task_parameters()["Height Goal"] == pytest.approx(0.3, abs=VALUE_TOL)
+        # All or nothing: an unknown mode rejects the weights and the state sent with it.
+        with pytest.raises(AgentError) as e:
+            agent.update(state=start, cost_weights={"Posture": 2.0}, mode="Run")
+        assert e.value.code == grpc.StatusCode.NOT_FOUND and "'Run'" in e.value.details
+        assert agent.get_mode() == "Stay" and agent.get_cost_weights() == weights
+        np.testing.assert_allclose(agent.get_state().qpos, qpos, rtol=0, atol=VALUE_TOL)
+        # A second change, back to the first mode: get_mode follows every update.
+        agent.update(mode="Loop")
+        assert agent.get_mode() == "Loop"

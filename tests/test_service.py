@@ -8,6 +8,7 @@ import sys
 import grpc
 import numpy as np
 import pytest
+from conftest import wait_until
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from recede.server.serve import SERVICE_NAME, create_server
@@ -16,6 +17,8 @@ from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
 TIMEOUT = 30.0  # seconds per call: generous for a loaded CI machine, never infinite
+WAIT_S = 60.0  # deadline of a wait on a condition: a hang guard, not a speed requirement
+SOAK_LOOPS = 100  # loops every thread of the concurrency soak completes before it stops
 
 
 @pytest.fixture(scope="module")
@@ -106,13 +109,14 @@ def test_planner_control(stub, cartpole):
     try:
         code, details = _code(stub.PlannerStep, pb.PlannerStepRequest(agent_id=agent))
         assert code == grpc.StatusCode.FAILED_PRECONDITION and "StopPlanning" in details
-        for _ in range(200):
-            stats = stub.GetPlannerStats(pb.GetPlannerStatsRequest(agent_id=agent),
-                                         timeout=TIMEOUT).stats
-            if stats.iterations >= 3:
-                break
+
+        def planned_three_times():
+            # Actions stay readable while the background planner iterates.
             stub.GetAction(pb.GetActionRequest(agent_id=agent), timeout=TIMEOUT)
-        assert stats.iterations >= 3
+            return stub.GetPlannerStats(pb.GetPlannerStatsRequest(agent_id=agent),
+                                        timeout=TIMEOUT).stats.iterations >= 3
+
+        wait_until(planned_three_times, WAIT_S, "3 background iterations")
     finally:
         stub.StopPlanning(pb.StopPlanningRequest(agent_id=agent), timeout=TIMEOUT)
 
@@ -258,18 +262,22 @@ def test_concurrent_clients_see_no_torn_state(stub):
     # Writers set states whose entries are all equal and weights that are all equal; readers
     # must only ever see such states and weight sets, while a planner thread keeps iterating.
     import threading
-    import time as _time
 
     agent = stub.CreateAgent(pb.CreateAgentRequest(task_id="cartpole"), timeout=TIMEOUT).agent_id
     errors, stop = [], threading.Event()
+    loops: list[int] = []  # loops completed, per thread
 
     def run(body):
+        slot = len(loops)
+        loops.append(0)
+
         def loop():
             i = 0
             try:
                 while not stop.is_set():
                     body(i)
                     i += 1
+                    loops[slot] = i
             except Exception as e:  # surfaced below
                 errors.append(e)
         return threading.Thread(target=loop)
@@ -301,12 +309,20 @@ def test_concurrent_clients_see_no_torn_state(stub):
     threads = [run(write_state), run(write_weights), run(plan), run(read), run(read)]
     for t in threads:
         t.start()
-    _time.sleep(2.0)  # a bounded soak: every thread loops until told to stop
-    stop.set()
-    for t in threads:
-        t.join(timeout=30)
-    stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent), timeout=TIMEOUT)
+    # Every thread loops until told to stop, and stop comes only once each has looped
+    # SOAK_LOOPS times: so each reader kept reading while every writer and the planner did
+    # that much work (a reader that died or never ran fails here, not silently).
+    try:
+        wait_until(lambda: errors or min(loops) >= SOAK_LOOPS, WAIT_S,
+                   f"every client thread to loop {SOAK_LOOPS} times")
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=TIMEOUT)
+        stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent), timeout=TIMEOUT)
     assert not errors, errors[:3]
+    assert not any(t.is_alive() for t in threads)
+    assert min(loops) >= SOAK_LOOPS, loops
 
 
 def test_create_agent_from_a_compiled_model(stub):
@@ -373,3 +389,434 @@ def test_update_applies_everything_or_nothing(stub):
         assert list(modes.mode_names) == ["default_mode"]
     finally:
         stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent), timeout=TIMEOUT)
+
+
+# -- every status code the adapter returns ------------------------------------------------------
+#
+# One row per exception class the adapter's _rpc maps, each triggered by a real request over
+# loopback (a monkeypatched agent method only where no request reaches that class). A mapping
+# added to _rpc without a row here fails test_every_mapping_of_the_adapter_has_a_row.
+
+# A user task file with two broken tasks: one that never implemented its residual (the engine's
+# NotImplementedError: UNIMPLEMENTED) and one whose residual has the wrong shape (a task bug, a
+# plain ValueError: INTERNAL).
+BROKEN_TASKS = '''
+"""Two broken user tasks on a slider: residual missing, and residual of the wrong shape."""
+
+import numpy as np
+
+from recede.server.task import Task
+
+
+class Unfinished(Task):
+    """Declares its cost terms but never implemented residual()."""
+
+    name = "status_unfinished"
+    task_file = "status_slider.xml"
+
+
+class Misshapen(Task):
+    """Returns one residual column where its two terms need two."""
+
+    name = "status_misshapen"
+    task_file = "status_slider.xml"
+
+    def residual(self, rollout, params):
+        return np.zeros(rollout.shape + (1,))
+'''
+
+BROKEN_SLIDER_XML = """
+<mujoco model="status_slider">
+  <worldbody>
+    <body name="mass"><joint name="x" type="slide" axis="1 0 0" damping="1"/>
+      <geom type="sphere" size="0.05"/></body>
+  </worldbody>
+  <actuator><motor name="push" joint="x" ctrlrange="-1 1"/></actuator>
+  <custom><numeric name="agent_horizon" data="0.3"/></custom>
+  <sensor>
+    <user name="Position" dim="1" user="0 1 0 10"/>
+    <user name="Control" dim="1" user="0 0.01 0 1"/>
+  </sensor>
+  <keyframe><key name="home" qpos="0.5"/></keyframe>
+</mujoco>
+"""
+
+# The status server holds its three agents plus one filler: the RESOURCE_EXHAUSTED row fills it.
+STATUS_MAX_AGENTS = 4
+
+
+class StatusEnv:
+    """A server of its own for the status table: a healthy agent and two broken-task agents.
+
+    Attributes:
+        server: the server (its ``service`` reaches the agents behind the RPCs).
+        stub: a stub on a loopback channel to it.
+        healthy: id of a cartpole agent.
+        unfinished: id of an agent of the task without a residual.
+        misshapen: id of an agent of the task whose residual has the wrong shape.
+    """
+
+    def __init__(self, server, stub: agent_pb2_grpc.AgentStub, healthy: str, unfinished: str,
+                 misshapen: str):
+        self.server, self.stub = server, stub
+        self.healthy, self.unfinished, self.misshapen = healthy, unfinished, misshapen
+
+    def agent(self, agent_id: str):
+        """The engine agent behind an id (to monkeypatch where no request reaches a branch)."""
+        return self.server.service.agent(agent_id)
+
+
+@pytest.fixture(scope="module")
+def status_env(tmp_path_factory):
+    from recede.server import registry
+
+    folder = tmp_path_factory.mktemp("status_tasks")
+    (folder / "status_slider.xml").write_text(BROKEN_SLIDER_XML)
+    (folder / "status_broken_tasks.py").write_text(BROKEN_TASKS)
+    names = registry.add_tasks(folder / "status_broken_tasks.py")
+    srv = create_server("127.0.0.1", 0, workers=4, max_agents=STATUS_MAX_AGENTS, nthread=1)
+    channel = grpc.insecure_channel(f"127.0.0.1:{srv.port}")
+    try:
+        grpc.channel_ready_future(channel).result(timeout=TIMEOUT)
+        stub = agent_pb2_grpc.AgentStub(channel)
+        ids = [stub.CreateAgent(pb.CreateAgentRequest(task_id=t), timeout=TIMEOUT).agent_id
+               for t in ("cartpole", "status_unfinished", "status_misshapen")]
+        yield StatusEnv(srv, stub, *ids)
+    finally:
+        channel.close()
+        srv.stop(grace=None)
+        with registry._user_lock:  # user tasks are process-wide: take back only ours
+            for name in names:
+                registry._user.pop(name, None)
+
+
+def _rejected(call, request) -> grpc.RpcError:
+    with pytest.raises(grpc.RpcError) as e:
+        call(request, timeout=TIMEOUT)
+    return e.value
+
+
+def _unknown_agent(env, monkeypatch):
+    return _rejected(env.stub.GetState, pb.GetStateRequest(agent_id="status-nope"))
+
+
+def _unknown_cost_term(env, monkeypatch):
+    return _rejected(env.stub.SetCostWeights, pb.SetCostWeightsRequest(
+        agent_id=env.healthy, cost_weights={"Verticality": 1.0}))
+
+
+def _parameter_out_of_range(env, monkeypatch):
+    return _rejected(env.stub.SetTaskParameters, pb.SetTaskParametersRequest(
+        agent_id=env.healthy, parameters={"Goal": pb.TaskParameterValue(numeric=9.0)}))
+
+
+def _qpos_of_the_wrong_size(env, monkeypatch):
+    return _rejected(env.stub.SetState, pb.SetStateRequest(
+        agent_id=env.healthy, state=pb.State(qpos=[1.0, 2.0, 3.0])))
+
+
+def _negative_deadline(env, monkeypatch):
+    return _rejected(env.stub.PlannerStep, pb.PlannerStepRequest(
+        agent_id=env.healthy, deadline_seconds=-1.0))
+
+
+def _nan_deadline(env, monkeypatch):
+    return _rejected(env.stub.PlannerStep, pb.PlannerStepRequest(
+        agent_id=env.healthy, deadline_seconds=float("nan")))
+
+
+def _negative_averaging(env, monkeypatch):
+    return _rejected(env.stub.GetAction, pb.GetActionRequest(
+        agent_id=env.healthy, averaging_duration=-0.1))
+
+
+def _model_that_does_not_load(env, monkeypatch):
+    return _rejected(env.stub.CreateAgent, pb.CreateAgentRequest(
+        task_id="cartpole", model=pb.Model(mjb=b"not a model")))
+
+
+def _settings_error(env, monkeypatch):
+    # No request reaches an unwrapped SettingsError (the agent rewraps it), so the agent method
+    # behind GetPlannerSettings raises one.
+    from recede.server.settings import SettingsError
+
+    def broken():
+        raise SettingsError("setting 'sampling_trajectories' must be >= 1, got 0")
+
+    monkeypatch.setattr(env.agent(env.healthy), "planner_settings", broken)
+    return _rejected(env.stub.GetPlannerSettings,
+                     pb.GetPlannerSettingsRequest(agent_id=env.healthy))
+
+
+def _planning_in_the_background(env, monkeypatch):
+    env.stub.StartPlanning(pb.StartPlanningRequest(agent_id=env.healthy), timeout=TIMEOUT)
+    try:
+        return _rejected(env.stub.PlannerStep, pb.PlannerStepRequest(agent_id=env.healthy))
+    finally:
+        env.stub.StopPlanning(pb.StopPlanningRequest(agent_id=env.healthy), timeout=TIMEOUT)
+
+
+def _server_full(env, monkeypatch):
+    held = len(env.stub.ListAgents(pb.ListAgentsRequest(), timeout=TIMEOUT).agents)
+    fillers = [env.stub.CreateAgent(pb.CreateAgentRequest(task_id="particle"),
+                                    timeout=TIMEOUT).agent_id
+               for _ in range(env.server.service.max_agents - held)]
+    try:
+        return _rejected(env.stub.CreateAgent, pb.CreateAgentRequest(task_id="particle"))
+    finally:
+        for agent_id in fillers:
+            env.stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent_id), timeout=TIMEOUT)
+
+
+def _residual_not_implemented(env, monkeypatch):
+    return _rejected(env.stub.GetResiduals, pb.GetResidualsRequest(agent_id=env.unfinished))
+
+
+def _planning_a_task_without_residual(env, monkeypatch):
+    return _rejected(env.stub.PlannerStep, pb.PlannerStepRequest(agent_id=env.unfinished))
+
+
+def _residual_of_the_wrong_shape(env, monkeypatch):
+    return _rejected(env.stub.PlannerStep, pb.PlannerStepRequest(agent_id=env.misshapen))
+
+
+def _runtime_error_in_the_engine(env, monkeypatch):
+    # A plain RuntimeError is a bug, not a FailedPreconditionError (which subclasses it).
+    def broken():
+        raise RuntimeError("status table: injected engine bug")
+
+    monkeypatch.setattr(env.agent(env.healthy), "residuals", broken)
+    return _rejected(env.stub.GetResiduals, pb.GetResidualsRequest(agent_id=env.healthy))
+
+
+# (row id, exception class _rpc catches, status, texts the details must contain, trigger)
+STATUS_CASES = [
+    ("unknown_agent", "NotFoundError", grpc.StatusCode.NOT_FOUND,
+     ("agent 'status-nope' not found",), _unknown_agent),
+    ("unknown_cost_term", "NotFoundError", grpc.StatusCode.NOT_FOUND,
+     ("'Verticality'", "Vertical"), _unknown_cost_term),
+    ("parameter_out_of_range", "OutOfRangeError", grpc.StatusCode.OUT_OF_RANGE,
+     ("Goal", "[-1.5, 1.5]"), _parameter_out_of_range),
+    ("qpos_size", "InvalidArgumentError", grpc.StatusCode.INVALID_ARGUMENT,
+     ("qpos", "expected 2 values"), _qpos_of_the_wrong_size),
+    ("negative_deadline", "InvalidArgumentError", grpc.StatusCode.INVALID_ARGUMENT,
+     ("deadline_seconds", "-1"), _negative_deadline),
+    ("nan_deadline", "InvalidArgumentError", grpc.StatusCode.INVALID_ARGUMENT,
+     ("deadline_seconds", "nan"), _nan_deadline),
+    ("negative_averaging", "InvalidArgumentError", grpc.StatusCode.INVALID_ARGUMENT,
+     ("averaging_duration",), _negative_averaging),
+    ("model_does_not_load", "TaskSpecError", grpc.StatusCode.INVALID_ARGUMENT,
+     ("mjb does not load",), _model_that_does_not_load),
+    ("settings_error", "SettingsError", grpc.StatusCode.INVALID_ARGUMENT,
+     ("sampling_trajectories",), _settings_error),
+    ("planning_in_background", "FailedPreconditionError", grpc.StatusCode.FAILED_PRECONDITION,
+     ("is planning in the background", "StopPlanning"), _planning_in_the_background),
+    ("server_full", "ResourceExhaustedError", grpc.StatusCode.RESOURCE_EXHAUSTED,
+     ("--max-agents", f"{STATUS_MAX_AGENTS} agents"), _server_full),
+    ("residual_not_implemented", "NotImplementedError", grpc.StatusCode.UNIMPLEMENTED,
+     ("status_unfinished", "residual()"), _residual_not_implemented),
+    ("plan_without_residual", "NotImplementedError", grpc.StatusCode.UNIMPLEMENTED,
+     ("status_unfinished", "residual()"), _planning_a_task_without_residual),
+    ("residual_wrong_shape", "Exception", grpc.StatusCode.INTERNAL,
+     ("ValueError: ", "status_misshapen", "residual returned shape"), _residual_of_the_wrong_shape),
+    ("runtime_error", "Exception", grpc.StatusCode.INTERNAL,
+     ("RuntimeError: status table: injected engine bug",), _runtime_error_in_the_engine),
+]
+
+
+@pytest.mark.parametrize("via,code,texts,trigger", [c[1:] for c in STATUS_CASES],
+                         ids=[c[0] for c in STATUS_CASES])
+def test_every_status_code_over_a_real_request(status_env, monkeypatch, via, code, texts,
+                                               trigger):
+    env = status_env
+    error = trigger(env, monkeypatch)
+    assert error.code() == code, (error.code(), error.details())
+    for text in texts:
+        assert text in error.details(), (text, error.details())
+    # The failure stayed inside its request: undo any patch, then the server answers the same
+    # RPC family for the healthy agent and still holds every agent of the table.
+    monkeypatch.undo()
+    env.stub.GetResiduals(pb.GetResidualsRequest(agent_id=env.healthy), timeout=TIMEOUT)
+    stats = env.stub.PlannerStep(pb.PlannerStepRequest(agent_id=env.healthy),
+                                 timeout=TIMEOUT).stats
+    assert stats.iterations >= 1
+    listed = {a.agent_id for a in env.stub.ListAgents(pb.ListAgentsRequest(),
+                                                     timeout=TIMEOUT).agents}
+    assert listed == {env.healthy, env.unfinished, env.misshapen}
+
+
+def test_every_mapping_of_the_adapter_has_a_row():
+    # Reads the mapping out of _rpc itself: a new except clause or status code needs a row.
+    import inspect
+    import re
+
+    from recede.server import service
+
+    source = inspect.getsource(service._rpc)
+    codes = set(re.findall(r"grpc\.StatusCode\.(\w+)", source))
+    caught = {name.strip() for group in re.findall(r"except \(?([\w, ]+?)\)? as e", source)
+              for name in group.split(",")}
+    assert codes == {c[2].name for c in STATUS_CASES}
+    assert caught == {c[1] for c in STATUS_CASES}
+
+
+# -- actions from the nominal and the previous policy; planning by deadline and by count --------
+
+# Actions read back over gRPC are float64 copies of the engine's: equal up to round-off.
+ACTION_TOL = 1e-12
+# A plant step over gRPC against the same mj_step run here: identical arithmetic, up to round-off.
+STEP_TOL = 1e-12
+# Knots of the plan at which the nominal action is compared with the plan's own actions.
+NOMINAL_KNOTS = (0, 3, 7)
+# The deadline test asks for far more iterations than fit into its deadline (each takes ms).
+HUGE_ITERATIONS = 1_000_000
+PLANNING_DEADLINE_S = 0.3
+HANG_GUARD_S = 60.0  # only stops a broken deadline from hanging the run; no timing is asserted
+
+
+@pytest.fixture
+def ilqg_cartpole(stub):
+    """A cartpole agent planning with iLQG (a feedback policy), from a state off the plan."""
+    response = stub.CreateAgent(pb.CreateAgentRequest(task_id="cartpole", planner="ilqg", seed=1),
+                                timeout=TIMEOUT)
+    agent = response.agent_id
+    stub.SetState(pb.SetStateRequest(agent_id=agent, state=pb.State(
+        time=0.0, qpos=[0.1, 2.5], qvel=[0.2, 0.0])), timeout=TIMEOUT)
+    yield agent
+    stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent), timeout=TIMEOUT)
+
+
+def _action(stub, agent: str, **fields) -> np.ndarray:
+    return np.asarray(stub.GetAction(pb.GetActionRequest(agent_id=agent, **fields),
+                                     timeout=TIMEOUT).action)
+
+
+def _plan(stub, agent: str, iterations: int = 1) -> pb.PlannerStats:
+    return stub.PlannerStep(pb.PlannerStepRequest(agent_id=agent, iterations=iterations),
+                            timeout=TIMEOUT).stats
+
+
+def test_nominal_action_is_the_plans_open_loop_action(stub, ilqg_cartpole):
+    agent = ilqg_cartpole
+    _plan(stub, agent, 2)
+    traj = stub.GetBestTrajectory(pb.GetBestTrajectoryRequest(agent_id=agent), timeout=TIMEOUT)
+    times, actions = array(traj.times), array(traj.actions)
+    # Oracle: the plan's own actions at its knots (the policy's nominal spline passes there).
+    for k in NOMINAL_KNOTS:
+        np.testing.assert_allclose(_action(stub, agent, time=times[k], nominal_action=True),
+                                   actions[k], rtol=0, atol=ACTION_TOL, err_msg=f"knot {k}")
+    # Push the plant off the plan: the nominal action ignores that, the feedback action does not
+    # (so this test tells the two apart).
+    stub.SetState(pb.SetStateRequest(agent_id=agent, state=pb.State(
+        time=times[0], qpos=[0.3, 2.9], qvel=[0.5, 0.0])), timeout=TIMEOUT)
+    nominal = _action(stub, agent, nominal_action=True)
+    np.testing.assert_allclose(nominal, actions[0], rtol=0, atol=ACTION_TOL)
+    feedback = _action(stub, agent)
+    assert not np.allclose(feedback, nominal, rtol=0, atol=ACTION_TOL), (feedback, nominal)
+
+
+def test_get_action_use_previous_policy_is_the_policy_before_the_last_iteration(
+        stub, ilqg_cartpole):
+    agent = ilqg_cartpole
+    t = 0.05  # a time inside the horizon, fixed so only the policy differs between reads
+    # Before any iteration the previous policy is the initial one, as is the current one.
+    np.testing.assert_allclose(_action(stub, agent, time=t, use_previous_policy=True),
+                               _action(stub, agent, time=t), rtol=0, atol=ACTION_TOL)
+    _plan(stub, agent)
+    first = _action(stub, agent, time=t)
+    first_nominal = _action(stub, agent, time=t, nominal_action=True)
+    _plan(stub, agent)
+    second = _action(stub, agent, time=t)
+    assert not np.allclose(second, first, rtol=0, atol=ACTION_TOL)  # the iteration changed it
+    # Oracle: what the current policy answered before the last iteration, with and without
+    # feedback (the two flags combine).
+    np.testing.assert_allclose(_action(stub, agent, time=t, use_previous_policy=True), first,
+                               rtol=0, atol=ACTION_TOL)
+    np.testing.assert_allclose(
+        _action(stub, agent, time=t, use_previous_policy=True, nominal_action=True),
+        first_nominal, rtol=0, atol=ACTION_TOL)
+
+
+def _local_step(state: pb.State, ctrl: np.ndarray) -> np.ndarray:
+    """``qpos, qvel`` after one cartpole plant step from ``state`` with ``ctrl``, run here."""
+    import mujoco
+
+    from recede.server.registry import task_definition
+
+    model = task_definition("cartpole").load().model
+    data = mujoco.MjData(model)
+    data.time, data.qpos[:], data.qvel[:] = state.time, state.qpos, state.qvel
+    data.ctrl[:] = ctrl
+    mujoco.mj_step(model, data)
+    return np.concatenate([data.qpos, data.qvel])
+
+
+def test_step_use_previous_policy_acts_with_the_policy_before_the_last_iteration(
+        stub, ilqg_cartpole):
+    agent = ilqg_cartpole
+    start = stub.GetState(pb.GetStateRequest(agent_id=agent), timeout=TIMEOUT).state
+    _plan(stub, agent)
+    first = _action(stub, agent)  # at the start state: what the policy of iteration 1 does
+    _plan(stub, agent)
+    second = _action(stub, agent)
+    assert not np.allclose(second, first, rtol=0, atol=ACTION_TOL)
+
+    def step(use_previous_policy: bool) -> np.ndarray:
+        stub.SetState(pb.SetStateRequest(agent_id=agent, state=start), timeout=TIMEOUT)
+        s = stub.Step(pb.StepRequest(agent_id=agent, use_previous_policy=use_previous_policy),
+                      timeout=TIMEOUT).state
+        return np.concatenate([s.qpos, s.qvel])
+
+    # Oracle: the same plant step run here with the action each policy gave at that state.
+    np.testing.assert_allclose(step(True), _local_step(start, first), rtol=0, atol=STEP_TOL)
+    np.testing.assert_allclose(step(False), _local_step(start, second), rtol=0, atol=STEP_TOL)
+
+
+def test_planner_step_deadline_overrides_the_iteration_count(stub, server):
+    created = stub.CreateAgent(pb.CreateAgentRequest(task_id="cartpole", seed=3), timeout=TIMEOUT)
+    agent = created.agent_id
+    engine = server.service.agent(agent)
+    try:
+        # HANG_GUARD_S only keeps a server that ignores the deadline from blocking the run for
+        # HUGE_ITERATIONS iterations; how long the call took is not asserted.
+        try:
+            stats = stub.PlannerStep(pb.PlannerStepRequest(
+                agent_id=agent, iterations=HUGE_ITERATIONS, deadline_seconds=PLANNING_DEADLINE_S),
+                timeout=HANG_GUARD_S).stats
+        except grpc.RpcError:
+            # Nothing cancels a count on the server, so a server that ignored the deadline keeps
+            # iterating after this call failed, pinning a CPU and the process's exit: make its
+            # next iteration raise, then report the failure.
+            def runaway(*args, **kwargs):
+                raise RuntimeError("deadline test: stopped a runaway PlannerStep")
+
+            engine.planner.optimize = runaway
+            raise
+        assert 1 <= stats.iterations < HUGE_ITERATIONS
+        # The reply reports where planning stopped: nothing kept iterating after it.
+        after = stub.GetPlannerStats(pb.GetPlannerStatsRequest(agent_id=agent),
+                                     timeout=TIMEOUT).stats
+        assert after.iterations == stats.iterations
+    finally:
+        stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent), timeout=TIMEOUT)
+
+
+def test_planner_step_iteration_counts(stub, server, cartpole):
+    agent = cartpole.agent_id
+    # The proto's uint32 says "at least 1 (0 means 1)": 0 runs exactly one iteration.
+    assert _plan(stub, agent, 0).iterations == 1
+    assert _plan(stub, agent, 3).iterations == 4
+    # Negative counts and counts past uint32 cannot even be written into the request.
+    for unrepresentable in (-1, 2**32):
+        with pytest.raises(ValueError):
+            pb.PlannerStepRequest(agent_id=agent, iterations=unrepresentable)
+    # The engine behind the RPC rejects what the wire cannot carry (its own callers can pass
+    # it), naming the field, and runs nothing.
+    from recede.server.errors import InvalidArgumentError
+
+    engine = server.service.agent(agent)
+    for bad in (0, -1, 1.5, float("nan"), True):
+        with pytest.raises(InvalidArgumentError, match="iterations"):
+            engine.planner_step(bad)
+    stats = stub.GetPlannerStats(pb.GetPlannerStatsRequest(agent_id=agent), timeout=TIMEOUT).stats
+    assert stats.iterations == 4
