@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
 from conftest import PointTask, make_task, point_xml
 from recede.server.agent import Agent
+from recede.server.cost import evaluate
 from recede.server.planners import PLANNERS, SamplingPlanner, planner_class
+from recede.server.planners.base import line_search_steps, trace_columns
+from recede.server.spec import TraceSensor
 from recede.server.errors import NotFoundError
 
 NAMES = sorted(PLANNERS)
@@ -102,6 +107,7 @@ def test_all_rollouts_failing_keeps_the_plan(planner):
     agent = _agent(planner, task=make_task(point_xml(), AlwaysNaN))
     stats = agent.planner_step()
     assert stats.failed == stats.rollouts and not np.isfinite(stats.best_return)
+    assert stats.improvement == 0.0  # inf - inf is no improvement (and never NaN)
     assert agent.best_trajectory() is None
     np.testing.assert_array_equal(agent.get_action(), [0.0, 0.0])
 
@@ -216,3 +222,137 @@ def test_published_trajectory_is_the_plans_rollout(planner):
         states.append(np.concatenate([data.qpos, data.qvel, data.act]))
     np.testing.assert_allclose(np.array(states), traj.states, rtol=0, atol=1e-12)
     assert traj.states.shape[1] == nq + nv + model.na
+
+
+def test_line_search_steps():
+    np.testing.assert_array_equal(line_search_steps(1, 1e-3), [1.0])
+    np.testing.assert_array_equal(line_search_steps(2, 1e-3), [1.0, 0.0])
+    np.testing.assert_allclose(line_search_steps(4, 1e-3), [1.0, 10**-1.5, 1e-3, 0.0], rtol=1e-14)
+
+
+def test_trace_columns_are_the_sensors_xyz():
+    traces = [TraceSensor("trace0", 4), TraceSensor("trace1", 10)]
+    assert trace_columns(traces) == [4, 5, 6, 10, 11, 12]
+
+
+def test_problem_duration_spans_the_knots():
+    agent = _agent("sampling")
+    p = agent.planner.problem
+    assert p.duration == (p.horizon_steps - 1) * p.timestep
+    assert p.timestep == agent.planning_model.opt.timestep
+
+
+@pytest.mark.parametrize("planner", NAMES)
+def test_candidate_traces_are_the_last_iterations_rollouts(planner):
+    agent = _agent(planner)
+    T = agent.settings.horizon_steps
+    assert agent.planner.candidate_traces().shape == (0, T, 1, 3)  # before any iteration
+    agent.planner_step()
+    traces = agent.planner.candidate_traces()
+    K = traces.shape[0]
+    assert K >= 1 and traces.shape == (K, T, 1, 3)
+    # The best plan is one of the candidates (every planner publishes a rolled-out candidate),
+    # and the trace is the trace sensor's reading along it.
+    best = agent.best_trajectory().traces
+    assert min(np.abs(traces[k] - best).max() for k in range(K)) == 0.0
+    column = agent.task.spec.traces[0].adr
+    rollout = agent.planner._candidates
+    np.testing.assert_array_equal(traces[..., 0, :], rollout.sensordata[:, :, column:column + 3])
+
+
+PHASES = {
+    "sampling": {"rollout"},
+    "gradient": {"nominal", "derivatives", "derivatives.transition", "linesearch"},
+    "ilqg": {"nominal", "derivatives", "backward", "linesearch", "derivatives.transition",
+             "derivatives.residual", "derivatives.cost"},
+}
+
+
+@pytest.mark.parametrize("planner", NAMES)
+def test_iteration_statistics(planner):
+    agent = _agent(planner)
+    before = time.perf_counter()
+    stats = agent.planner_step()
+    elapsed = time.perf_counter() - before
+    assert isinstance(stats.winner, int) and stats.winner >= 0
+    assert 0.0 <= stats.rollout_seconds <= stats.total_seconds <= elapsed
+    assert all(v >= 0.0 for v in stats.phases.values())
+    # Phase names are part of the API (GetPlannerStats, the stats stream).
+    assert set(stats.phases) == PHASES[planner]
+    assert stats.rollouts >= 1 and stats.failed == 0
+    traj = agent.best_trajectory()
+    np.testing.assert_array_equal(traj.term_values.shape, (len(traj.times), 2))
+    # Term values are the task's: the weighted sum per knot is the risk-neutral stage cost.
+    np.testing.assert_allclose(traj.term_values @ agent.config.weights, traj.costs, rtol=1e-12)
+
+
+@pytest.mark.parametrize("planner", NAMES)
+def test_reset_holds_the_home_keyframe_action(planner):
+    xml = point_xml().replace('<key name="home" qpos="0.05 -0.05"/>',
+                              '<key name="home" qpos="0.05 -0.05" ctrl="0.3 -0.4"/>')
+    agent = Agent(make_task(xml), planner=planner, nthread=0)
+    np.testing.assert_array_equal(agent.get_action(), [0.3, -0.4])
+    np.testing.assert_array_equal(agent.get_action(time=5.0), [0.3, -0.4])
+
+
+def test_sampling_nominal_return_is_the_resampled_plan():
+    # Oracle: the previous plan resampled at the new start time and rolled out by the engine.
+    agent = _agent("sampling")
+    agent.planner_step()
+    for _ in range(3):
+        agent.step()
+    planner, p = agent.planner, agent.planner.problem
+    nodes = agent.state.time + planner._knots.node_offsets
+    actions = planner._knots.actions(planner.policy.actions(nodes)[None])
+    rollout, failed = p.engine.rollout(agent.state, actions)
+    config = agent.config
+    expected = evaluate(p.task.spec.terms, config.weights, config.risk,
+                        p.task.residuals(rollout, config.params), failed).returns[0]
+    assert agent.planner_step().nominal_return == expected
+
+
+def test_sampling_with_no_exploration_keeps_the_nominal():
+    agent = _agent("sampling", sampling_exploration=0.0)
+    for _ in range(3):
+        stats = agent.planner_step()
+        assert stats.winner == 0 and stats.best_return == stats.nominal_return
+
+
+def test_sampling_zero_second_exploration_is_no_second_exploration():
+    # (0.1, 0) means "no second value": the draws must be exactly those of (0.1,).
+    one = _agent("sampling", seed=4, sampling_exploration=0.1)
+    two = _agent("sampling", seed=4, sampling_exploration=[0.1, 0.0])
+    nominal = np.full((one.planner.settings.spline_points, 2), 0.05)
+    np.testing.assert_array_equal(one.planner.sample_candidates(nominal),
+                                  two.planner.sample_candidates(nominal))
+
+
+def test_sampling_second_exploration_scales_with_each_range():
+    # Ranges [-1, 1] and [-2, 2]: the narrow candidates' std is 0.01 and 0.02 per actuator.
+    agent = _agent("sampling", sampling_trajectories=4000, sampling_exploration=[0.01, 0.5])
+    values = agent.planner.sample_candidates(np.zeros((4, 2)))[1:]
+    narrow = np.abs(values[:, :, 0]).max(axis=1) < 0.1
+    # About 3200 narrow candidates x 4 nodes: the sample std is within 3 % (about 5 sigma).
+    np.testing.assert_allclose(values[narrow].std(axis=(0, 1)), [0.01, 0.02], rtol=0.03)
+
+
+def test_sampling_scores_with_the_task_parameters():
+    class Target(PointTask):
+        """The goal's x comes from the parameter Goal, not the mocap body."""
+
+        def residual(self, rollout, params):
+            r = super().residual(rollout, params)
+            r[..., 0] = rollout.qpos[..., 0] - params["Goal"]
+            return r
+
+    xml = point_xml(custom='<numeric name="residual_Goal" data="0.3 -1 1"/>')
+    agent = _agent("sampling", task=make_task(xml, Target))
+    agent.set_task_parameters({"Goal": -0.4})
+    stats = agent.planner_step()
+    traj = agent.best_trajectory()
+    rollout, failed = agent.planner.problem.engine.rollout(agent.state, np.concatenate(
+        [traj.actions, traj.actions[-1:]])[None])
+    residual = agent.task.residuals(rollout, agent.config.params)
+    assert np.all(residual[0, :, 0] == rollout.qpos[0, :, 0] + 0.4)
+    expected = evaluate(agent.task.spec.terms, agent.config.weights, 0.0, residual, failed)
+    assert stats.best_return == pytest.approx(float(expected.returns[0]), rel=1e-12)
