@@ -170,8 +170,8 @@ def norm_derivatives(
             hessian = np.where((c > 0.0)[..., None, None], hessian, 0.0)
         return NormDerivatives(value, gradient, hessian)
     if norm is NormType.L2:
-        s = np.sqrt(np.einsum("...i,...i->...", r, r) + p * p)
-        inv_s = np.divide(1.0, s, out=np.zeros_like(s), where=s > 0.0)
+        # s >= p > 0: norm parameters are positive (checked when the task is parsed).
+        inv_s = 1.0 / np.sqrt(np.einsum("...i,...i->...", r, r) + p * p)
         gradient = r * inv_s[..., None]
         outer = gradient[..., :, None] * gradient[..., None, :]
         hessian = (eye - outer) * inv_s[..., None, None]
@@ -184,7 +184,7 @@ def norm_derivatives(
     elif norm is NormType.POWER:
         a = np.abs(r)
         gradient = np.sign(r) * p * a ** (p - 1.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):  # 0 ** (p - 2); 0 * inf at p = 1
             diagonal = p * (p - 1.0) * a ** (p - 2.0)
         diagonal = np.where(np.isfinite(diagonal), diagonal, 0.0)
     elif norm is NormType.SMOOTH_ABS:
@@ -197,7 +197,7 @@ def norm_derivatives(
         d = a**q
         e = d + p**q
         s = e ** (1.0 / q)
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore"):  # 0 ** (q - 2) for q < 2; s, e > 0 (never 0 * inf)
             c = s * a ** (q - 2.0) / e
         c = np.where(np.isfinite(c), c, 0.0)
         gradient = c * r

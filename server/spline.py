@@ -55,21 +55,21 @@ def interpolation_matrix(
     # and the segment fraction into [0, 1] gives constant extrapolation at both ends.
     lower = np.searchsorted(t, q, side="right") - 1
     if kind is Interpolation.ZERO:
-        W[rows, np.clip(lower, 0, S - 1)] = 1.0
+        W[rows, np.maximum(lower, 0)] = 1.0  # lower <= S - 1 always
         return W
     i = np.clip(lower, 0, S - 2)
     span = t[i + 1] - t[i]
     s = np.clip((q - t[i]) / span, 0.0, 1.0)
     if kind is Interpolation.LINEAR:
-        W[rows, i] += 1.0 - s
-        W[rows, i + 1] += s
+        W[rows, i] = 1.0 - s  # each row has these two entries only
+        W[rows, i + 1] = s
         return W
     # Cubic Hermite: p(s) = h00 p_i + h10 span m_i + h01 p_{i+1} + h11 span m_{i+1}, slopes m = D p.
     s2, s3 = s * s, s * s * s
     h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
     h01, h11 = -2 * s3 + 3 * s2, s3 - s2
-    W[rows, i] += h00
-    W[rows, i + 1] += h01
+    W[rows, i] = h00
+    W[rows, i + 1] = h01
     D = slope_matrix(t)
     W += (h10 * span)[:, None] * D[i] + (h11 * span)[:, None] * D[i + 1]
     return W
@@ -188,14 +188,13 @@ class SplinePolicy:
 
     def actions(self, times: np.ndarray) -> np.ndarray:
         """``(K, nu)`` actions at ``(K,)`` times (the same values as ``interpolation_matrix``)."""
-        q = times if isinstance(times, np.ndarray) and times.ndim == 1 else np.atleast_1d(
-            np.asarray(times, dtype=float))
+        q = np.atleast_1d(np.asarray(times, dtype=float))  # no copy of a float vector
         t, p = self.times, self.values
         S = t.shape[0]
         if S < 2:
             out = np.zeros((q.shape[0], p.shape[1])) if S == 0 else np.repeat(p, len(q), axis=0)
         elif self.kind is Interpolation.ZERO:
-            out = p[np.clip(t.searchsorted(q, side="right") - 1, 0, S - 1)]
+            out = p[np.maximum(t.searchsorted(q, side="right") - 1, 0)]  # <= S - 1 always
         else:
             i = np.minimum(np.maximum(t.searchsorted(q, side="right") - 1, 0), S - 2)
             span = t[i + 1] - t[i]
@@ -221,7 +220,7 @@ class SplinePolicy:
             return self.actions(np.array([time]))[0]
         i = bisect.bisect_right(t, time) - 1
         if self.kind is Interpolation.ZERO:
-            out = p[min(max(i, 0), S - 1)].copy()
+            out = p[max(i, 0)].copy()  # i <= S - 1 always
         else:
             i = min(max(i, 0), S - 2)
             span = t[i + 1] - t[i]

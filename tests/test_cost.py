@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -190,3 +192,53 @@ def test_derivatives_are_vectorised_over_time():
     for name in ("value", "x", "u", "xx", "uu", "xu"):
         np.testing.assert_allclose(getattr(d, name)[4], getattr(one, name), rtol=1e-12)
     assert d.xx.shape == (T, nx, nx) and d.xu.shape == (T, nx, nu)
+
+
+def test_risk_at_the_neutral_tolerance_is_applied():
+    # MJPC's rule: the transform is skipped only strictly below the tolerance.
+    l = np.array(2.0)
+    assert risk(l, RISK_NEUTRAL_TOLERANCE) == pytest.approx(
+        np.expm1(2.0 * RISK_NEUTRAL_TOLERANCE) / RISK_NEUTRAL_TOLERANCE, rel=1e-15)
+    assert risk(l, RISK_NEUTRAL_TOLERANCE) != 2.0
+    terms, weights, nr = _terms()
+    res = _LinearResidual(nr, 3, 2, seed=8)
+    d = stage_cost_derivatives(terms, weights, res(np.zeros(3), np.zeros(2)), res.A, res.B)
+    assert risk_derivatives(d, RISK_NEUTRAL_TOLERANCE) is not d
+
+
+def test_risk_returns_floats():
+    assert risk(np.array([1, 2]), 0.0).dtype == np.float64
+    assert risk([1, 2], 0.5).dtype == np.float64
+
+
+def test_total_return_of_one_trajectory():
+    assert total_return(np.array([1.0, 2.0, 6.0])) == 3.0
+
+
+def test_scoring_non_finite_and_huge_costs_raises_no_warnings():
+    # Diverged rollouts are expected while planning: scoring them must stay silent (no
+    # RuntimeWarning per iteration in a server's log), and overflow is a failed rollout.
+    terms, weights, nr = _terms()
+    r = np.random.default_rng(9).normal(size=(3, 4, nr))
+    r[0, 1, 0] = np.nan
+    r[1, 2, 0] = 1e200  # its square overflows
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ev = evaluate(terms, weights, 1.0, r, np.zeros(3, dtype=bool))
+        big = risk(np.array([1e6]), 10.0)
+    np.testing.assert_array_equal(ev.failed, [True, True, False])
+    assert big[0] == np.inf
+
+
+def test_unit_weights_are_not_skipped():
+    terms, weights, nr = _terms()
+    rng = np.random.default_rng(10)
+    r, rx, ru = rng.normal(size=nr), rng.normal(size=(nr, 3)), rng.normal(size=(nr, 2))
+    ones = np.ones_like(weights)
+    d = stage_cost_derivatives(terms, ones, r, rx, ru)
+    parts = [stage_cost_derivatives(terms[i:i + 1], ones[i:i + 1], r, rx, ru)
+             for i in range(len(terms))]
+    for name in ("value", "x", "u", "xx", "uu", "xu"):
+        np.testing.assert_allclose(getattr(d, name), sum(getattr(p, name) for p in parts),
+                                   rtol=1e-13, err_msg=name)
+    assert d.value == pytest.approx(float(stage_cost(term_values(terms, r), ones)), rel=1e-13)

@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
 from conftest import fd_gradient
-from recede.server.norms import NORM_PARAMETER_COUNT, NormType, norm_derivatives, norm_value
+from recede.server.norms import (
+    NORM_PARAMETER_COUNT,
+    NormType,
+    norm_derivatives,
+    norm_value,
+    value_kernel,
+)
 
 # Central differences with step 1e-6 are accurate to ~1e-9 relative on these smooth functions;
 # 1e-6 leaves room for round-off in the Hessian (differences of gradients).
@@ -32,7 +40,7 @@ PARAMS = {
 # the Hessian is unbounded at a zero entry) and between 2 and 3.
 EXTRA = [(NormType.L22, (0.05, 4.0)), (NormType.SMOOTH_ABS2, (0.2, 4.0)), (NormType.POWER, (2.5,)),
          (NormType.POWER, (1.5,)), (NormType.L22, (0.1, 1.5)), (NormType.SMOOTH_ABS2, (0.1, 1.5)),
-         (NormType.POWER, (2.0,)), (NormType.SMOOTH_ABS2, (0.2, 2.0))]
+         (NormType.POWER, (2.0,)), (NormType.SMOOTH_ABS2, (0.2, 2.0)), (NormType.POWER, (1.0,))]
 CASES = [(n, p) for n, p in PARAMS.items()] + EXTRA
 POINTS = [[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [1.0, 1.0], [-1.0, -1.0], [0.3, -0.7]]
 
@@ -59,6 +67,8 @@ def _smooth_at(norm, params, point) -> bool:
     return not zero
 
 
+DIAGONAL = {NormType.QUADRATIC, NormType.COSH, NormType.POWER, NormType.SMOOTH_ABS,
+            NormType.SMOOTH_ABS2, NormType.RECTIFY}
 FD_CASES = [(n, p, x) for n, p in CASES for x in POINTS if _smooth_at(n, p, x)]
 
 
@@ -86,8 +96,12 @@ def test_gradient_and_hessian_match_finite_differences(norm, params, point):
     scale = max(1.0, np.abs(d.hessian).max())
     np.testing.assert_allclose(d.hessian, fd_hessian, atol=_HESS_TOL * scale,
                                err_msg=f"Hessian of {norm.name}")
-    if d.diagonal is not None:
+    # Norms that sum a function of each entry (and the quadratic) report their Hessian's
+    # diagonal, which callers use instead of dense products.
+    if norm in DIAGONAL:
         np.testing.assert_array_equal(d.hessian, np.diag(d.diagonal), err_msg="diagonal")
+    else:
+        assert d.diagonal is None
 
 
 # Exact value, gradient and Hessian diagonal at r = (0, 0), derived by hand from each definition.
@@ -106,6 +120,7 @@ ZERO_CASES = [
     (NormType.POWER, (2.5,), 0.0, 0.0, 0.0),
     (NormType.POWER, (2.0,), 0.0, 0.0, 2.0),
     (NormType.POWER, (1.5,), 0.0, 0.0, 0.0),
+    (NormType.POWER, (1.0,), 0.0, 0.0, 0.0),
     (NormType.SMOOTH_ABS, (0.1,), 0.0, 0.0, 10.0),
     (NormType.SMOOTH_ABS2, (0.2, 2.0), 0.0, 0.0, 5.0),
     (NormType.SMOOTH_ABS2, (0.2, 4.0), 0.0, 0.0, 0.0),
@@ -191,3 +206,35 @@ def test_large_residuals_do_not_overflow():
     assert np.isfinite(norm_value(NormType.RECTIFY, r, (0.1,)))
     d = norm_derivatives(NormType.RECTIFY, r, (0.1,))
     assert np.all(np.isfinite(d.gradient)) and np.all(np.isfinite(d.hessian))
+
+
+@pytest.fixture(autouse=True)
+def _fresh_kernels():
+    """Builds every value kernel inside the test that uses it (they are cached per process)."""
+    value_kernel.cache_clear()
+    yield
+    value_kernel.cache_clear()
+
+
+@pytest.mark.parametrize("norm,params", CASES, ids=lambda c: str(c))
+def test_integer_residuals_are_read_as_floats(norm, params):
+    r = np.array([[1, -2], [0, 3]])[..., :1 if norm is NormType.NULL else 2]
+    d = norm_derivatives(norm, r, params)
+    f = norm_derivatives(norm, r.astype(float), params)
+    assert d.value.dtype == d.gradient.dtype == d.hessian.dtype == np.float64
+    np.testing.assert_array_equal(d.value, f.value)
+    np.testing.assert_array_equal(d.gradient, f.gradient)
+    np.testing.assert_array_equal(norm_value(norm, r, params), f.value)
+    assert norm_value(norm, r.tolist(), params).dtype == np.float64
+
+
+@pytest.mark.parametrize("norm,params,value,gradient,curvature", ZERO_CASES,
+                         ids=lambda c: str(c))
+def test_zero_residuals_raise_no_warnings(norm, params, value, gradient, curvature):
+    # Powers below 2 divide by zero at r = 0 internally; that must stay silent (it happens at
+    # every knot where a term is satisfied).
+    n = 1 if norm is NormType.NULL else 3
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        norm_derivatives(norm, np.zeros((2, n)), params)
+        norm_derivatives(norm, np.array([[0.0] * (n - 1) + [0.5]]), params)

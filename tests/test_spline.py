@@ -12,6 +12,7 @@ from recede.server.spline import (
     interpolation_matrix,
     node_times,
     slope_matrix,
+    slopes,
 )
 
 ALL = list(Interpolation)
@@ -158,3 +159,41 @@ def test_knot_schedule_actions():
     np.testing.assert_allclose(sched.node_offsets, [0.0, 0.5, 1.0])
     values = np.array([[[0.0], [2.0], [-4.0]]])
     np.testing.assert_allclose(sched.actions(values)[0, :, 0], [0.0, 1.0, 1.0, -1.0, -1.0])
+
+
+def test_integer_inputs_are_read_as_floats():
+    # Plans may be built from integer lists (a client's JSON, a keyframe): no truncation.
+    m = slopes(np.array([0, 1, 3]), np.array([[0], [1], [0]]))
+    np.testing.assert_array_equal(m[:, 0], [1.0, 0.25, -0.5])
+    for kind in ALL:
+        policy = SplinePolicy([0, 1, 3], [[0], [1], [0]], kind, np.array([-5.0]),
+                              np.array([5.0]))
+        got = policy.actions([0.5, 2])
+        assert got.dtype == np.float64
+        np.testing.assert_allclose(got, interpolation_matrix(np.array([0.0, 1.0, 3.0]),
+                                                             np.array([0.5, 2.0]), kind)
+                                   @ np.array([[0.0], [1.0], [0.0]]), atol=1e-15)
+        assert policy.action(0.5).dtype == np.float64
+
+
+def test_two_node_cubic_policy():
+    # Two nodes: both slopes are the segment's, so the cubic is the straight line.
+    policy = SplinePolicy([0.0, 2.0], [[0.0, 1.0], [2.0, -1.0]], Interpolation.CUBIC,
+                          np.full(2, -5.0), np.full(2, 5.0))
+    np.testing.assert_allclose(policy.actions(np.array([0.5, 1.0])), [[0.5, 0.5], [1.0, 0.0]],
+                               atol=1e-15)
+    np.testing.assert_allclose(policy.action(1.5), [1.5, -0.5], atol=1e-15)
+
+
+def test_knot_schedule_writes_every_knot():
+    # The output buffer is fresh memory each call: every knot must be written, for every row.
+    sched = KnotSchedule(0.3, 4, 0.1, 2, Interpolation.LINEAR, np.full(2, -9.0), np.full(2, 9.0))
+    rng = np.random.default_rng(5)
+    values = rng.normal(size=(6, 2, 2))
+    expected = np.einsum("ks,bsu->bku", sched.matrix, values)
+    for _ in range(3):
+        out = sched.actions(values)
+        np.testing.assert_allclose(out[:, :-1], expected, atol=1e-15)
+        np.testing.assert_array_equal(out[:, -1], out[:, -2])
+        values = rng.normal(size=(6, 2, 2))
+        expected = np.einsum("ks,bsu->bku", sched.matrix, values)
