@@ -108,6 +108,9 @@ def test_all_rollouts_failing_keeps_the_plan(planner):
     stats = agent.planner_step()
     assert stats.failed == stats.rollouts and not np.isfinite(stats.best_return)
     assert stats.improvement == 0.0  # inf - inf is no improvement (and never NaN)
+    assert stats.winner == 0 and stats.iteration == 1
+    assert 0.0 <= stats.rollout_seconds <= stats.total_seconds
+    assert set(stats.phases) <= PHASES[planner]
     assert agent.best_trajectory() is None
     np.testing.assert_array_equal(agent.get_action(), [0.0, 0.0])
 
@@ -260,6 +263,12 @@ def test_candidate_traces_are_the_last_iterations_rollouts(planner):
     np.testing.assert_array_equal(traces[..., 0, :], rollout.sensordata[:, :, column:column + 3])
 
 
+# Rollouts of a first iteration (from the initial open-loop plan).
+ROLLOUTS = {
+    "sampling": lambda s: s.trajectories,
+    "gradient": lambda s: 1 + s.trajectories,
+    "ilqg": lambda s: 1 + s.num_rollouts,
+}
 PHASES = {
     "sampling": {"rollout"},
     "gradient": {"nominal", "derivatives", "derivatives.transition", "linesearch"},
@@ -276,7 +285,8 @@ def test_iteration_statistics(planner):
     elapsed = time.perf_counter() - before
     assert isinstance(stats.winner, int) and stats.winner >= 0
     assert 0.0 <= stats.rollout_seconds <= stats.total_seconds <= elapsed
-    assert all(v >= 0.0 for v in stats.phases.values())
+    assert all(0.0 <= v <= stats.total_seconds for v in stats.phases.values())
+    assert stats.rollouts == ROLLOUTS[planner](agent.planner.settings)
     # Phase names are part of the API (GetPlannerStats, the stats stream).
     assert set(stats.phases) == PHASES[planner]
     assert stats.rollouts >= 1 and stats.failed == 0
@@ -336,7 +346,8 @@ def test_sampling_second_exploration_scales_with_each_range():
     np.testing.assert_allclose(values[narrow].std(axis=(0, 1)), [0.01, 0.02], rtol=0.03)
 
 
-def test_sampling_scores_with_the_task_parameters():
+@pytest.mark.parametrize("planner", NAMES)
+def test_planners_score_with_the_task_parameters(planner):
     class Target(PointTask):
         """The goal's x comes from the parameter Goal, not the mocap body."""
 
@@ -346,7 +357,7 @@ def test_sampling_scores_with_the_task_parameters():
             return r
 
     xml = point_xml(custom='<numeric name="residual_Goal" data="0.3 -1 1"/>')
-    agent = _agent("sampling", task=make_task(xml, Target))
+    agent = _agent(planner, task=make_task(xml, Target))
     agent.set_task_parameters({"Goal": -0.4})
     stats = agent.planner_step()
     traj = agent.best_trajectory()
@@ -356,3 +367,51 @@ def test_sampling_scores_with_the_task_parameters():
     assert np.all(residual[0, :, 0] == rollout.qpos[0, :, 0] + 0.4)
     expected = evaluate(agent.task.spec.terms, agent.config.weights, 0.0, residual, failed)
     assert stats.best_return == pytest.approx(float(expected.returns[0]), rel=1e-12)
+
+
+def test_gradient_step_moves_a_node_by_half_its_range():
+    # The direction is scaled so that at alpha = 1 the largest node change, relative to its
+    # actuator's half range, is exactly 1 (ranges [-1, 1] and [-2, 2]). The plan starts at the
+    # lower bounds' midpoints and the goal pulls the actions up, so that step is not clipped.
+    xml = point_xml().replace('<key name="home" qpos="0.05 -0.05"/>',
+                              '<key name="home" qpos="0.05 -0.05" ctrl="-0.5 -1"/>')
+    agent = Agent(make_task(xml), planner="gradient", nthread=0,
+                  settings={"gradient_trajectories": 2})
+    stats = agent.planner_step()
+    assert stats.winner == 0  # the full step improved on the initial plan
+    change = agent.planner.policy.values - np.array([-0.5, -1.0])
+    half_range = 0.5 * (agent.planner.problem.ctrl_upper - agent.planner.problem.ctrl_lower)
+    assert np.abs(change / half_range).max() == pytest.approx(1.0, rel=1e-12)
+    assert np.all(agent.planner.policy.values < agent.planner.problem.ctrl_upper)  # unclipped
+
+
+@pytest.mark.parametrize("planner", ["gradient", "ilqg"])
+def test_plans_stay_within_the_control_range(planner):
+    # Node values (not only the clamped actions read from them) stay in range: a node beyond a
+    # bound would bend the interpolation between nodes.
+    agent = _agent(planner)
+    agent.set_state(qpos=[0.9, -0.9])
+    agent.set_cost_weights({"Control": 0.0})  # far goal, free actions: the bounds bind
+    lo, hi = agent.planner.problem.ctrl_lower, agent.planner.problem.ctrl_upper
+    for _ in range(5):
+        agent.planner_step()
+        policy = agent.planner.policy
+        nodes = policy.values if planner == "gradient" else policy.nominal.values
+        assert np.all(nodes >= lo) and np.all(nodes <= hi)
+    assert np.any(np.isclose(nodes, lo) | np.isclose(nodes, hi))
+
+
+@pytest.mark.parametrize("planner", ["gradient", "ilqg"])
+def test_derivative_planners_without_a_gradient_keep_the_plan(planner):
+    # All weights zero: the return is 0 everywhere, so there is nothing to descend.
+    agent = _agent(planner)
+    agent.set_cost_weights({"Position": 0.0, "Control": 0.0})
+    for _ in range(3):
+        stats = agent.planner_step()
+        assert stats.best_return == stats.nominal_return == 0.0 and stats.improvement == 0.0
+        assert stats.winner == 0 and stats.failed == 0
+        assert 0.0 <= stats.rollout_seconds <= stats.total_seconds
+        np.testing.assert_array_equal(agent.get_action(), [0.0, 0.0])
+    if planner == "gradient":
+        assert stats.rollouts == 1 and set(stats.phases) == {"nominal", "derivatives",
+                                                             "derivatives.transition"}

@@ -125,12 +125,11 @@ class GradientPlanner(Planner):
         trial, failed = p.engine.rollout(start, self.knots.actions(values))
         ev = evaluate(terms, config.weights, config.risk, p.task.residuals(trial, config.params),
                       failed)
+        # The last step is alpha = 0: the nominal itself, rolled out again in the batch, so the
+        # winner is never worse than the nominal (and finite, as the nominal is).
         winner = int(np.argmin(ev.returns))
         phases["linesearch"] = _time.perf_counter() - t0
         best = float(ev.returns[winner])
-        if best > nominal_return or not math.isfinite(best):
-            winner = len(self._steps) - 1  # the alpha = 0 candidate: the nominal itself
-            best = float(ev.returns[winner])
         self._publish(SplinePolicy(nodes, values[winner], s.representation, lo, hi),
                       trajectory_of(trial, winner, ev, p.task.spec.traces), trial)
         return self._stats(t_begin, best, nominal_return, winner, int(ev.failed.sum()),
