@@ -160,11 +160,12 @@ class DerivativeEngine:
             traj.time[0, :, None], traj.qpos[0], traj.qvel[0], traj.act[0], traj.ctrl[0],
             traj.mocap_pos[0].reshape(T, -1), traj.mocap_quat[0].reshape(T, -1), traj.userdata[0],
         ], axis=1)  # laid out as _KNOT_STATE, in mjtState bit order
-        parts = np.array_split(knots, self.nthread)
+        workers = self._workers  # None when single-threaded or closed: all knots differenced here
+        parts = np.array_split(knots, self.nthread if workers is not None else 1)
         futures = [
-            self._workers.submit(self._transition, k, parts[k], states, (A, B, C, D))
+            workers.submit(self._transition, k, parts[k], states, (A, B, C, D))
             for k in range(1, len(parts)) if len(parts[k])
-        ] if self._workers is not None else []
+        ]
         self._transition(0, parts[0], states, (A, B, C, D))
         for f in futures:
             f.result()

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import threading
+from types import SimpleNamespace
+
 import mujoco
 import numpy as np
 import pytest
 
 from conftest import make_task
+from recede.server import derivatives as derivatives_module
 from recede.server.cost import evaluate
 from recede.server.derivatives import (
     DerivativeEngine,
@@ -201,19 +205,37 @@ def test_dof_perturbation_matches_mj_integratePos(arm):
         np.testing.assert_allclose(diff, 0.03 * vel, atol=1e-12)
 
 
+# Interpolated knots are convex combinations of two evaluated ones: only round-off separates
+# the engine's blend from the test's.
+_INTERP_TOL = 1e-12
+
+
 def test_skipped_knots_are_interpolated(arm):
     task, start = arm
     model = task.model
     np.testing.assert_array_equal(evaluated_knots(10, 2), [0, 3, 6, 8, 9])
     np.testing.assert_array_equal(evaluated_knots(10, 0), np.arange(10))
+    # The last two knots are evaluated even off the stride, and short horizons stay in range.
+    np.testing.assert_array_equal(evaluated_knots(9, 2), [0, 3, 6, 7, 8])
+    np.testing.assert_array_equal(evaluated_knots(2, 3), [0, 1])
+    np.testing.assert_array_equal(evaluated_knots(1, 0), [0])
     rollout, _ = RolloutEngine(model, nthread=0).rollout(start, np.full((1, 10, 3), 0.2))
     traj = rollout.row(0)
     full = DerivativeEngine(task, model).transition_jacobians(traj)
     skipped = DerivativeEngine(task, model, skip=2).transition_jacobians(traj)
-    for M_full, M_skip in zip(full, skipped):
-        np.testing.assert_array_equal(M_skip[[0, 3, 6, 8]], M_full[[0, 3, 6, 8]])
-        np.testing.assert_allclose(M_skip[1], (2 * M_full[0] + M_full[3]) / 3, rtol=1e-12,
-                                   atol=1e-15)
+    knots = evaluated_knots(10, 2)
+    for name, M_full, M_skip in zip("ABCD", full, skipped):
+        # A and B stop at T-2, C and D at T-1: every knot of each is either evaluated or lies
+        # strictly between two evaluated ones (gaps 0-3 and 3-6 test the weights off a = 0,
+        # 6-8 the last gap of A and B).
+        evaluated = knots[knots < len(M_full)]
+        np.testing.assert_array_equal(M_skip[evaluated], M_full[evaluated], err_msg=name)
+        for k in sorted(set(range(len(M_full))) - set(evaluated)):
+            a, b = evaluated[evaluated < k].max(), evaluated[evaluated > k].min()
+            w = (k - a) / (b - a)
+            np.testing.assert_allclose(M_skip[k], (1 - w) * M_full[a] + w * M_full[b],
+                                       rtol=_INTERP_TOL, atol=_INTERP_TOL * np.abs(M_full).max(),
+                                       err_msg=f"{name}[{k}]")
 
 
 def test_threads_give_identical_derivatives(arm):
@@ -228,8 +250,14 @@ def test_threads_give_identical_derivatives(arm):
 
 def test_rk4_is_rejected_naming_the_setting():
     task = make_task(ARM_XML.replace('integrator="Euler"', 'integrator="RK4"'), ArmTask)
-    with pytest.raises(InvalidArgumentError, match="agent_integrator"):
+    with pytest.raises(InvalidArgumentError, match="agent_integrator") as caught:
         DerivativeEngine(task, task.model)
+    # The message is the user's fix: it names the limitation and every integrator that works.
+    assert str(caught.value) == (
+        "derivative planners need a planning integrator that mjd_transitionFD supports; the "
+        "planning model uses RK4: set agent_integrator to 0 (Euler), 2 (implicit) or 3 "
+        "(implicitfast)"
+    )
 
 
 def test_batched_position_difference_matches_mj_differentiatePos(arm):
@@ -262,3 +290,233 @@ def test_forward_residual_differences_agree_with_central(arm):
     _, rx_f, ru_f = forward.residual_jacobians(traj, C, D, config.params)
     np.testing.assert_allclose(rx_f, rx_c, atol=1e-5)
     np.testing.assert_allclose(ru_f, ru_c, atol=1e-5)
+
+
+# The arm with its elbow and slide pushed past joint limits (two active constraints, so the
+# solver's result depends on its warmstart) and a sensor that reads the control directly (so
+# D is not zero).
+LIMITED_ARM_XML = ARM_XML.replace(
+    'damping="0.1"/>', 'damping="0.1" range="-0.3 0.3"/>').replace(
+    'damping="0.5"/>', 'damping="0.5" range="-0.02 0.02"/>').replace(
+    '<framepos name="tip" objtype="site" objname="tip"/>',
+    '<framepos name="tip" objtype="site" objname="tip"/><actuatorfrc name="frc" actuator="m0"/>')
+
+
+def _fresh_transition(model, traj, t, epsilon, centered):
+    """``mjd_transitionFD`` at knot ``t`` from a new ``MjData`` (no solver history)."""
+    d = mujoco.MjData(model)
+    d.time = traj.time[0, t]
+    d.qpos[:], d.qvel[:], d.act[:] = traj.qpos[0, t], traj.qvel[0, t], traj.act[0, t]
+    d.ctrl[:], d.userdata[:] = traj.ctrl[0, t], traj.userdata[0, t]
+    d.mocap_pos[:], d.mocap_quat[:] = traj.mocap_pos[0, t], traj.mocap_quat[0, t]
+    nx, nu, ns = 2 * model.nv + model.na, model.nu, model.nsensordata
+    out = (np.zeros((nx, nx)), np.zeros((nx, nu)), np.zeros((ns, nx)), np.zeros((ns, nu)))
+    mujoco.mjd_transitionFD(model, d, epsilon, centered, *out)
+    return out
+
+
+@pytest.mark.parametrize("centered", [None, True], ids=["default-forward", "centred"])
+def test_transition_jacobians_equal_mjd_transitionFD_from_fresh_data(arm, centered):
+    # Each knot must be differenced as if from a new MjData: the engine's reused data may not
+    # carry the previous knot's solver warmstart, and its default is forward differences.
+    _, start = arm  # the elbow (0.4) and the slide (0.05) start past the limits below
+    task = make_task(LIMITED_ARM_XML, ArmTask)
+    model = task.model
+    rollout, _ = RolloutEngine(model, nthread=0).rollout(start, np.full((1, 6, 3), 0.3))
+    traj = rollout.row(0)
+    data = mujoco.MjData(model)
+    start.to_data(data)
+    mujoco.mj_forward(model, data)
+    assert data.nefc == 2  # both limits active: the warmstart matters
+    engine = (DerivativeEngine(task, model) if centered is None
+              else DerivativeEngine(task, model, centered=centered))
+    A, B, C, D = engine.transition_jacobians(traj)
+    assert A.shape == (5, engine.nx, engine.nx) and C.shape == (6, model.nsensordata, engine.nx)
+    assert np.abs(D).max() > 0.5  # the actuator-force sensor reads the control
+    for t in range(6):
+        fA, fB, fC, fD = _fresh_transition(model, traj, t, 1e-6, bool(centered))
+        if t < 5:
+            np.testing.assert_array_equal(A[t], fA, err_msg=f"A[{t}]")
+            np.testing.assert_array_equal(B[t], fB, err_msg=f"B[{t}]")
+        np.testing.assert_array_equal(C[t], fC, err_msg=f"C[{t}]")
+        np.testing.assert_array_equal(D[t], fD, err_msg=f"D[{t}]")
+
+
+# A point mass on two slides with quadratic terms of residuals linear in (x, u): the
+# Gauss-Newton derivatives are then exact and known by hand. The residual reads the control
+# only through an actuator-force sensor (so dr/du comes from D), and reads a task parameter,
+# userdata, the mocap goal's position and orientation and a sensor by name.
+LINEAR_XML = """
+<mujoco>
+  <option timestep="0.01" integrator="Euler" gravity="0 0 0"><flag contact="disable"/></option>
+  <size nuserdata="1"/>
+  <worldbody>
+    <body name="goal" mocap="true" pos="0.3 -0.2 0" quat="0.8 0.6 0 0">
+      <geom size="0.01" contype="0" conaffinity="0"/>
+    </body>
+    <body name="mass">
+      <joint name="x" type="slide" axis="1 0 0" damping="0.5"/>
+      <joint name="y" type="slide" axis="0 1 0" damping="0.5"/>
+      <geom type="sphere" size="0.02" mass="0.5"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="ux" joint="x" ctrlrange="-2 2"/>
+    <motor name="uy" joint="y" ctrlrange="-2 2"/>
+  </actuator>
+  <custom>
+    <numeric name="agent_horizon" data="0.05"/>
+    <numeric name="agent_timestep" data="0.01"/>
+    <numeric name="residual_offset" data="0.7"/>
+  </custom>
+  <sensor>
+    <user name="Mix" dim="1" user="0 2 0 10"/>
+    <user name="Goal" dim="2" user="0 3 0 10"/>
+    <actuatorfrc name="frc" actuator="ux"/>
+  </sensor>
+</mujoco>
+"""
+
+# Forward differences of a linear residual err only by round-off, ~1e-16 / 1e-6 per unit of
+# residual, times weights of a few units: 1e-7 leaves a wide margin.
+_HAND_TOL = 1e-7
+
+
+class LinearTask(Task):
+    name = "linear"
+
+    def __init__(self, model, spec):
+        super().__init__(model, spec)
+        self._goal = self.mocap("goal")
+
+    def residual(self, rollout, params):
+        r = np.empty(rollout.shape + (3,))
+        r[..., 0] = (rollout.qvel[..., 0] + rollout.sensor("frc")[..., 0]
+                     - params["offset"] * rollout.userdata[..., 0])
+        r[..., 1] = rollout.qpos[..., 0] - rollout.mocap_pos[..., self._goal, 0]
+        r[..., 2] = rollout.qpos[..., 1] - rollout.mocap_quat[..., self._goal, 1]
+        return r
+
+
+def _linear_trajectory(T):
+    task = make_task(LINEAR_XML, LinearTask)
+    data = mujoco.MjData(task.model)
+    data.qpos[:], data.qvel[:], data.userdata[:] = [0.1, -0.3], [0.4, 0.2], [0.5]
+    actions = np.random.default_rng(1).uniform(-1, 1, size=(1, T, task.model.nu))
+    rollout, _ = RolloutEngine(task.model, nthread=0).rollout(State.from_data(data), actions)
+    return task, rollout.row(0)
+
+
+@pytest.mark.parametrize("T, centered, risk", [(1, False, 0.0), (5, False, 0.3), (5, True, 0.0)])
+def test_cost_derivatives_equal_hand_values_on_a_linear_task(T, centered, risk):
+    task, traj = _linear_trajectory(T)
+    defaults = CostConfig.defaults(task.spec)
+    config = CostConfig(defaults.weights, risk, defaults.params)
+    d = DerivativeEngine(task, task.model, centered=centered).compute(traj, config)
+
+    # By hand, in the tangent space x = (dq_x, dq_y, v_x, v_y): l = w0/2 r0^2 + w1/2 (r1^2 + r2^2)
+    # with r0 = v_x + u_x - offset * userdata, r1 = q_x - goal_x, r2 = q_y - goal_quat_y.
+    w0, w1 = defaults.weights
+    q, v, u = traj.qpos[0], traj.qvel[0], traj.ctrl[0]
+    r0 = v[:, 0] + u[:, 0] - 0.7 * 0.5
+    r1 = q[:, 0] - traj.mocap_pos[0, :, 0, 0]
+    r2 = q[:, 1] - traj.mocap_quat[0, :, 0, 1]
+    zero = np.zeros(T)
+    l = 0.5 * w0 * r0**2 + 0.5 * w1 * (r1**2 + r2**2)
+    lx = np.stack([w1 * r1, w1 * r2, w0 * r0, zero], axis=-1)
+    lu = np.stack([w0 * r0, zero], axis=-1)
+    lxx = np.broadcast_to(np.diag([w1, w1, w0, 0.0]), (T, 4, 4))
+    luu = np.broadcast_to(np.diag([w0, 0.0]), (T, 2, 2))
+    lxu = np.zeros((T, 4, 2))
+    lxu[:, 2, 0] = w0
+    if risk:  # rho = (e^{R l} - 1) / R and its Gauss-Newton chain rule
+        s = np.exp(risk * l)[:, None]
+        s2 = s[..., None]
+        l, lx, lu, lxx, luu, lxu = (
+            np.expm1(risk * l) / risk, s * lx, s * lu,
+            s2 * lxx + risk * s2 * lx[:, :, None] * lx[:, None, :],
+            s2 * luu + risk * s2 * lu[:, :, None] * lu[:, None, :],
+            s2 * lxu + risk * s2 * lx[:, :, None] * lu[:, None, :])
+    for name, got, expected in (("value", d.cost.value, l), ("x", d.cost.x, lx),
+                                ("u", d.cost.u, lu), ("xx", d.cost.xx, lxx),
+                                ("uu", d.cost.uu, luu), ("xu", d.cost.xu, lxu)):
+        np.testing.assert_allclose(got, expected / T, rtol=_HAND_TOL, atol=_HAND_TOL,
+                                   err_msg=name)
+    # The per-knot values sum to the total return, as the planners' line searches assume.
+    r = task.residuals(traj, config.params)
+    J = evaluate(task.spec.terms, config.weights, risk, r, np.zeros(1, bool)).returns[0]
+    np.testing.assert_allclose(d.cost.value.sum(), J, rtol=1e-12)
+    assert d.A.shape == (T - 1, 4, 4) and d.B.shape == (T - 1, 4, 2)
+
+
+def test_phase_timings_are_clock_differences(arm, monkeypatch):
+    # A scripted clock makes the accounting exact without asserting real durations: compute()
+    # reads it before and after each phase.
+    task, start = arm
+    rollout, _ = RolloutEngine(task.model, nthread=0).rollout(start, np.full((1, 4, 3), 0.1))
+    traj, config = rollout.row(0), CostConfig.defaults(task.spec)
+    engine = DerivativeEngine(task, task.model, nthread=1)
+    real = engine.compute(traj, config)
+    for seconds in (real.transition_seconds, real.residual_seconds, real.cost_seconds):
+        assert np.isfinite(seconds) and seconds >= 0.0
+    ticks = iter([10.0, 11.5, 13.75, 20.0])
+    clock = SimpleNamespace(perf_counter=lambda: next(ticks))
+    monkeypatch.setattr(derivatives_module, "_time", clock)
+    d = engine.compute(traj, config)
+    assert (d.transition_seconds, d.residual_seconds, d.cost_seconds) == (1.5, 2.25, 6.25)
+
+
+def test_for_planner_takes_every_difference_setting(arm):
+    task, start = arm
+    settings = SimpleNamespace(fd_epsilon=1e-4, fd_centered=True, derivative_skip=2)
+    engine = DerivativeEngine.for_planner(task, task.model, settings)
+    assert (engine.epsilon, engine.centered, engine.skip) == (1e-4, True, 2)
+    # Each setting changes the Jacobians (the step, the scheme, the interpolation), so equality
+    # with an engine built from the same values shows they are all used.
+    rollout, _ = RolloutEngine(task.model, nthread=0).rollout(start, np.full((1, 7, 3), 0.1))
+    traj = rollout.row(0)
+    explicit = DerivativeEngine(task, task.model, epsilon=1e-4, centered=True, skip=2)
+    for a, b in zip(engine.transition_jacobians(traj), explicit.transition_jacobians(traj)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_each_knot_is_differenced_once_on_the_engine_threads(arm, monkeypatch):
+    # Records which knot (by its time) each mjd_transitionFD call differences, and on which
+    # thread: one thread means the caller's alone; more means named worker threads, which
+    # close() stops (and close() may be called again).
+    task, start = arm
+    calls = []
+    original = mujoco.mjd_transitionFD
+
+    def recording(m, d, *args):
+        calls.append((d.time, threading.current_thread()))
+        original(m, d, *args)
+
+    monkeypatch.setattr(mujoco, "mjd_transitionFD", recording)
+    T, skip = 9, 1
+    rollout, _ = RolloutEngine(task.model, nthread=0).rollout(start, np.full((1, T, 3), 0.1))
+    traj = rollout.row(0)
+    caller = threading.current_thread()
+    for nthread in (1, 3):
+        calls.clear()
+        engine = DerivativeEngine(task, task.model, skip=skip, nthread=nthread)
+        assert engine.nthread == nthread
+        engine.transition_jacobians(traj)
+        np.testing.assert_array_equal(sorted(t for t, _ in calls),
+                                      traj.time[0, evaluated_knots(T, skip)])
+        workers = {th for _, th in calls if th is not caller}
+        if nthread == 1:
+            assert not workers
+        else:
+            assert workers
+            assert {th.name for th in workers} <= {"recede-derivatives_0", "recede-derivatives_1"}
+        before = engine.transition_jacobians(traj)
+        engine.close()
+        assert not any(th.is_alive() for th in workers)
+        engine.close()
+        # A closed engine still differences every knot, on the caller's thread.
+        calls.clear()
+        after = engine.transition_jacobians(traj)
+        assert {th for _, th in calls} == {caller}
+        for a, b in zip(before, after):
+            np.testing.assert_array_equal(a, b)
