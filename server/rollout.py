@@ -8,8 +8,9 @@ actions ``u_0 .. u_{T-1}`` and returns knots ``x_0 .. x_{T-1}``: the start state
 not used). Mocap poses and userdata enter every step through the control spec, because rollouts
 otherwise start from the model's defaults.
 
-A rollout that diverges is detected by its time stopping short (MuJoCo then repeats its last
-state) or by non-finite values; it is reported in ``failed`` and never raises.
+A rollout that diverges is detected and reported in ``failed``, never raised: ``mujoco.rollout``
+resets a diverged rollout and stops it, so its clock falls short; ``mujoco.batch`` (closed loop)
+resets it and steps on, so there MuJoCo's own divergence warnings of each copy are counted.
 """
 
 from __future__ import annotations
@@ -29,6 +30,16 @@ from recede.server.state import FULLPHYSICS, State, state_offsets
 from recede.server.task import Rollout, sensor_slices
 
 _S = mujoco.mjtState
+
+
+# MuJoCo's warnings that mean a simulation went bad and was reset (mjtWarning).
+_DIVERGENCE = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADCTRL)]
+
+
+def _divergence_warnings(batch: mj_batch.Batch) -> np.ndarray:
+    """``(nbatch,)`` how many divergence warnings each copy of a batch has raised so far."""
+    return batch.warning[:, _DIVERGENCE, 1].sum(axis=1)
 
 
 def available_cpus() -> int:
@@ -118,7 +129,9 @@ class RolloutEngine:
 
         Execution choices are redone at the next batch of each shape. ``0`` lifts the reserve.
         """
-        limit = max(1, available_cpus() - max(count, 0))
+        # Never more threads than the rollout objects built for this engine (the machine's CPUs
+        # then): the affinity may have widened since.
+        limit = min(max(1, available_cpus() - max(count, 0)), len(self._rollouts))
         if limit != self._ncpu:
             self._ncpu = limit
             self._executions.clear()
@@ -319,6 +332,7 @@ class RolloutEngine:
         f["mocap_quat"][:] = start.mocap_quat
         f["userdata"][:] = start.userdata
         f["qacc_warmstart"][:] = 0.0  # as a fresh rollout
+        warnings_before = _divergence_warnings(batch)
         B = nbatch
         time = np.empty((B, T))
         qpos, qvel, act = np.empty((B, T, m.nq)), np.empty((B, T, m.nv)), np.empty((B, T, m.na))
@@ -333,6 +347,9 @@ class RolloutEngine:
         expected_end = start.time + T * m.opt.timestep
         failed = ~(np.abs(f["time"] - expected_end) <= 0.5 * m.opt.timestep)
         failed |= ~np.isfinite(qpos).all(axis=(1, 2))
+        # A copy that diverged was reset and stepped on: at a start time near 0 its clock can
+        # still end on time, but MuJoCo counted the warning.
+        failed |= _divergence_warnings(batch) > warnings_before
         rollout = Rollout(
             time=time, qpos=qpos, qvel=qvel, act=act, ctrl=ctrl, sensordata=sensors,
             mocap_pos=start.mocap_pos, mocap_quat=start.mocap_quat, userdata=start.userdata,
