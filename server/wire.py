@@ -101,7 +101,7 @@ def stats_message(stats: IterationStats | None, rate: float = 0.0) -> pb.Planner
 def trajectory_message(traj: Trajectory | None) -> pb.GetBestTrajectoryResponse:
     """A GetBestTrajectoryResponse (empty with steps = 0 before the first plan)."""
     if traj is None:
-        return pb.GetBestTrajectoryResponse(steps=0)
+        return pb.GetBestTrajectoryResponse()  # every field at its default: steps = 0
     return pb.GetBestTrajectoryResponse(
         steps=len(traj.times), times=tensor(traj.times), states=tensor(traj.states),
         actions=tensor(traj.actions), costs=tensor(traj.costs), traces=tensor(traj.traces),
@@ -128,11 +128,9 @@ def _varint(n: int) -> bytes:
 
 def tensor_bytes(a: np.ndarray) -> bytes:
     """The serialised :class:`Tensor` of an array (as ``tensor(a).SerializeToString()``)."""
-    a = np.require(a, dtype="<f8", requirements="C")  # keeps 0-d arrays 0-d, as tensor() does
-    out = b""
-    if a.size:
-        raw = a.tobytes()
-        out += b"\x0a" + _varint(len(raw)) + raw
+    a = np.asarray(a, dtype="<f8")  # 0-d stays 0-d, as in tensor(); tobytes() is C order
+    raw = a.tobytes()
+    out = b"\x0a" + _varint(len(raw)) + raw if a.size else b""
     if a.ndim:
         shape = b"".join(_varint(int(d)) for d in a.shape)
         out += b"\x12" + _varint(len(shape)) + shape

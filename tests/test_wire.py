@@ -13,6 +13,7 @@ from recede.server.agent import Agent
 from recede.server.errors import InvalidArgumentError
 from recede.server.planners import IterationStats
 from recede.server.state import State
+from recede.server.task import Task
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import stream_pb2 as spb
 
@@ -45,6 +46,8 @@ def test_tensor_without_shape_is_a_vector():
     np.testing.assert_array_equal(wire.array(t), [1.0, 2.0, 3.0])
     assert wire.tensor_bytes(np.float64(2.5)) == pb.Tensor(data=[2.5]).SerializeToString()
     assert wire.tensor(np.array([[1, 2]], dtype=np.int32)).data == [1.0, 2.0]  # float64 always
+    for a in (np.array([[1, 2], [3, 4]]), np.arange(6.0).reshape(2, 3).T, np.array([True])):
+        assert wire.tensor_bytes(a) == wire.tensor(a).SerializeToString()
 
 
 @pytest.mark.parametrize("n", [0, 1, 127, 128, 300, 16383, 16384, 2**21, 2**35])
@@ -56,7 +59,7 @@ def test_varint_is_protobufs(n):
 
 def test_state_round_trip():
     state = State(time=1.25, qpos=np.array([0.1, -0.2]), qvel=np.array([3.0, 4.0]),
-                  act=np.zeros(0), mocap_pos=np.array([[0.1, 0.2, 0.3], [1.0, 2.0, 3.0]]),
+                  act=np.array([0.5]), mocap_pos=np.array([[0.1, 0.2, 0.3], [1.0, 2.0, 3.0]]),
                   mocap_quat=np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]]),
                   userdata=np.array([7.0, 8.0]))
     message = wire.state_message(state)
@@ -64,9 +67,9 @@ def test_state_round_trip():
     assert list(message.mocap_pos) == [0.1, 0.2, 0.3, 1.0, 2.0, 3.0]
     assert list(message.mocap_quat) == [1.0, 0, 0, 0, 0, 1.0, 0, 0]
     fields = wire.state_fields(pb.State.FromString(message.SerializeToString()))
-    assert set(fields) == {"time", "qpos", "qvel", "mocap_pos", "mocap_quat", "userdata"}
+    assert set(fields) == {"time", "qpos", "qvel", "act", "mocap_pos", "mocap_quat", "userdata"}
     assert fields["time"] == 1.25
-    for name in ("qpos", "qvel", "userdata"):
+    for name in ("qpos", "qvel", "act", "userdata"):
         np.testing.assert_array_equal(fields[name], getattr(state, name))
     np.testing.assert_array_equal(fields["mocap_pos"], state.mocap_pos.ravel())
 
@@ -108,6 +111,8 @@ def _stats(best=1.5, nominal=2.0):
 
 def test_stats_message():
     assert wire.stats_message(None, 12.0) == pb.PlannerStats(iterations_per_second=12.0)
+    assert wire.stats_message(None).iterations_per_second == 0.0
+    assert wire.stats_message(_stats()).iterations_per_second == 0.0
     m = wire.stats_message(_stats(), 7.0)
     assert (m.iterations, m.best_return, m.nominal_return, m.improvement, m.failed) == (
         4, 1.5, 2.0, 0.5, 3)
@@ -154,6 +159,7 @@ def test_stream_payloads_decode_to_their_values(agent):
     weights = np.array([2.0, 0.5])
     costs = spb.Costs.FromString(wire.costs_payload(["Position", "Control"], weights, traj, 3))
     assert list(costs.terms) == ["Position", "Control"] and list(costs.weights) == [2.0, 0.5]
+    assert costs.iteration == 3
     assert costs.total == pytest.approx(weights @ traj.term_values[0], rel=1e-15)
     assert costs.total_return == traj.total_return
     np.testing.assert_array_equal(wire.array(costs.term_values), traj.term_values)
@@ -183,3 +189,62 @@ def test_describe_agent(agent):
     assert list(params["Gait"].options) == ["Walk", "Trot", "Gallop"]
     assert params["Gait"].option_index == 1
     assert list(m.modes) == ["Stand", "Walk", "Run"]
+
+
+def _canonical(message) -> bytes:
+    return message.SerializeToString(deterministic=True)
+
+
+def test_stream_payloads_are_exactly_the_messages(agent):
+    # Decoding alone would accept stray bytes (protobuf keeps unknown fields): re-serialised,
+    # each payload must be the ordinary message's bytes, field for field.
+    traj = agent.best_trajectory()
+    expected = spb.Plan(iteration=3, steps=len(traj.times), total_return=traj.total_return,
+                        times=wire.tensor(traj.times), states=wire.tensor(traj.states),
+                        actions=wire.tensor(traj.actions))
+    assert _canonical(spb.Plan.FromString(wire.plan_payload(traj, 3))) == _canonical(expected)
+    candidates = np.zeros((2,) + traj.traces.shape)
+    expected = spb.Traces(iteration=3, names=["trace0"], best=wire.tensor(traj.traces),
+                          candidates=wire.tensor(candidates))
+    got = spb.Traces.FromString(wire.traces_payload(["trace0"], traj.traces, candidates, 3))
+    assert _canonical(got) == _canonical(expected)
+
+
+# A model whose describe_agent fields all differ from their proto defaults: activations, an
+# unnamed actuator, a non-quadratic norm and a non-zero lower weight bound.
+DESCRIBED_XML = """
+<mujoco>
+  <worldbody>
+    <body><joint name="x" type="slide" axis="1 0 0"/><geom size="0.1" mass="1"/></body>
+  </worldbody>
+  <actuator>
+    <general joint="x" dyntype="filter" dynprm="0.1" ctrlrange="-1 1"/>
+    <motor name="push" joint="x" ctrlrange="-1 1"/>
+  </actuator>
+  <custom><numeric name="agent_horizon" data="0.2"/></custom>
+  <sensor>
+    <user name="Reach" dim="1" user="2 3.0 0.5 10 0.1"/>
+    <jointpos name="pos" joint="x"/>
+  </sensor>
+</mujoco>
+"""
+
+
+class _Reach(Task):
+    name = "described"
+
+    def residual(self, rollout, params):
+        return rollout.qpos[..., :1]
+
+
+def test_describe_agent_fields_that_differ_from_defaults():
+    with Agent(make_task(DESCRIBED_XML, _Reach), nthread=0) as agent:
+        m = wire.describe_agent("a2", agent)
+        assert m.stream_key == ""
+        assert m.model.na == 1 and m.model.nu == 2
+        assert list(m.model.actuators) == ["", "push"]
+        term = m.cost_terms[0]
+        assert (term.norm, term.weight, term.weight_lower, term.weight_upper) == (2, 3.0, 0.5, 10)
+        assert list(term.params) == [0.1]
+        state = wire.state_message(agent.state)
+        assert list(state.act) == [0.0]
