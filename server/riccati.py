@@ -61,7 +61,7 @@ def box_qp(
         g: ``(n,)`` gradient.
         lower: ``(n,)`` lower bounds.
         upper: ``(n,)`` upper bounds (``lower <= upper``).
-        x0: warm start (clamped into the box); zeros if None.
+        x0: warm start; zeros if None (either clamped into the box).
         positive_definite: ``H`` is known to be positive definite, so every free block is too
             (principal submatrices) and the checks are skipped.
 
@@ -69,7 +69,7 @@ def box_qp(
         The solution, or None if ``H`` is not positive definite on the free set.
     """
     n = g.shape[0]
-    x = np.zeros(n) if x0 is None else np.minimum(np.maximum(x0, lower), upper)
+    x = np.minimum(np.maximum(np.zeros(n) if x0 is None else x0, lower), upper)  # in the box
     Hx = H @ x
     value = x @ (0.5 * Hx + g)
     checked = None  # the free set whose sub-Hessian is known to be positive definite
@@ -173,9 +173,11 @@ def backward_pass(
     At, Bt, cxu_T = A[-1], B[-1], cost.xu[-1]
     cz[-1, nx:] += cost.u[-1]
     czz[-1, nx:, nx:] += cost.uu[-1] + Bt.T @ cxu_T + cxu_T.T @ Bt
+    # Only Q_zz's upper blocks (Qxx, Qxu, Quu) are read below, so the lower-left (Qux) block is
+    # left without the terminal cross term.
     czz[-1, :nx, nx:] += At.T @ cxu_T
-    czz[-1, nx:, :nx] += (At.T @ cxu_T).T
-    # Regularisation added to Q_zz's action columns (its state block is never regularised).
+    # Regularisation added to Q_zz's action columns: only Qxu_r and Quu_r are read from the
+    # regularised matrix, so its state block (and lower-left block) may hold anything.
     if regularization is Regularization.CONTROL:
         reg = np.zeros((nx + nu, nx + nu))
         reg[nx:, nx:] = mu * np.eye(nu)
@@ -183,7 +185,6 @@ def backward_pass(
     elif regularization in (Regularization.STATE_CONTROL, Regularization.VALUE):
         # mu B^T B and mu A^T B: from F^T (mu I) F, i.e. V_xx + mu I inside Q_xu and Q_uu.
         reg = mu * (np.swapaxes(F, 1, 2) @ F)
-        reg[:, :nx, :nx] = 0.0
     else:
         reg = np.zeros_like(czz)
     k = np.zeros((T - 1, nu))
