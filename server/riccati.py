@@ -217,7 +217,12 @@ def backward_pass(
             kt, Kt = qp.x, np.zeros((nu, nx))
             f = qp.free
             if f.any():
-                Kt[f] = -np.linalg.solve(Quu_r[np.ix_(f, f)], Qxu_r[:, f].T)
+                try:
+                    # The box QP may stop before checking the free block (zero gradient), so
+                    # it can still be singular here: then this pass fails (raise mu).
+                    Kt[f] = -np.linalg.solve(Quu_r[np.ix_(f, f)], Qxu_r[:, f].T)
+                except np.linalg.LinAlgError:
+                    return None
         if not (np.isfinite(kt).all() and np.isfinite(Kt).all()):
             return None
         k[t], K[t] = kt, Kt

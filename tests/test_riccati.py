@@ -647,3 +647,14 @@ def test_box_qp_without_a_warm_start_stays_in_a_box_that_excludes_zero():
     got = box_qp(np.eye(1), np.zeros(1), np.array([-2.0]), np.array([-1.0]))
     np.testing.assert_array_equal(got.x, [-1.0])
     assert not got.free[0]
+
+
+def test_singular_free_block_after_the_box_qp_fails_the_pass():
+    # Zero cost (Quu = 0, Qu = 0) without regularisation: the box QP stops at once (zero
+    # gradient, every action free) and the free block cannot give gains. The pass must fail
+    # (None: the planner raises mu), not raise.
+    A, B, cost, u = _problem()
+    zero = CostDerivatives(np.zeros(3), np.zeros((3, 1)), np.zeros((3, 1)), np.zeros((3, 1, 1)),
+                           np.zeros((3, 1, 1)), np.zeros((3, 1, 1)))
+    assert backward_pass(A, B, zero, u, np.array([-1.0]), np.array([1.0]), mu=0.0,
+                         regularization=Regularization.NONE, limits=True) is None

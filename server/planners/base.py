@@ -111,7 +111,9 @@ class IterationStats:
         best_return: total return of the published plan.
         nominal_return: total return of the previous plan resampled at the start time.
         improvement: ``max(nominal_return - best_return, 0)``.
-        winner: index of the winning candidate (0 = the nominal).
+        winner: index of the published candidate in the iteration's batch: for sampling, 0 is
+            the nominal; for the line-search planners, the step index (0 the full step, the
+            last alpha = 0); for iLQG keeping its nominal, the index of the nominal copy.
         failed: number of failed candidate rollouts.
         rollouts: candidate rollouts run.
         rollout_seconds: wall time in physics.

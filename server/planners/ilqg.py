@@ -116,10 +116,10 @@ class FeedbackPolicy:
             qpos[:, a:a + 4] /= np.linalg.norm(qpos[:, a:a + 4], axis=1, keepdims=True)
         qvel = (1 - s) * self.qvel[i] + s * self.qvel[i + 1]
         act = (1 - s) * self.act[i] + s * self.act[i + 1]
-        # Gains live on the T-1 action knots: interpolate there, holding the last.
-        j = np.minimum(i, T - 2)
-        j1 = np.minimum(j + 1, T - 2)
-        gains = (1 - s[:, :, None]) * self.gains[j] + s[:, :, None] * self.gains[j1]
+        # Gains live on the T-1 action knots (i <= T-2 already): interpolate there, holding the
+        # last.
+        j1 = np.minimum(i + 1, T - 2)
+        gains = (1 - s[:, :, None]) * self.gains[i] + s[:, :, None] * self.gains[j1]
         return self.nominal.actions(times), qpos, qvel, act, gains
 
     def feedback_actions(
