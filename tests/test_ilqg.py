@@ -13,7 +13,7 @@ from recede.server.agent import Agent
 from recede.server.demo import run_closed_loop
 from recede.server.cost import evaluate
 from recede.server.planners.base import line_search_steps
-from recede.server.planners.ilqg import FeedbackPolicy
+from recede.server.planners.ilqg import FeedbackPolicy, regularization_factor
 from recede.server.riccati import Regularization, backward_pass
 from recede.server.spline import Interpolation
 from recede.server.state import State
@@ -452,3 +452,30 @@ def test_non_finite_derivatives_keep_the_plan(monkeypatch):
     assert stats.best_return == stats.nominal_return and stats.winner == 0
     assert set(stats.phases) == {"nominal", "derivatives", "backward"}
     assert planner.policy is initial
+
+
+# (improvement, expected terms, step, factor). The expected decrease at step a is
+# -(a e0 + a^2 e1); with e = (-2, 0) it is 2a, so ratios below are exact in binary.
+REGULARIZATION_RULE = [
+    (0.0, (-2.0, 0.0), 1.0, 4.0),     # no improvement
+    (-1.0, (-2.0, 0.0), 1.0, 4.0),    # worse
+    (0.5, (-2.0, 0.0), 0.0, 4.0),     # the nominal kept (step 0)
+    (1.5, (-2.0, 0.0), 1.0, 0.5),     # surprise 0.75 > 0.5
+    (0.4, (-2.0, 0.0), 1.0, 0.5),     # surprise 0.2 but a long step (> 0.3)
+    (0.25, (-2.0, 0.0), 0.25, 1.0),   # surprise exactly 0.5: not above it
+    (0.3, (-2.0, 0.0), 0.25, 0.5),    # surprise 0.6
+    (0.05, (-2.0, 0.0), 0.25, 1.0),   # surprise exactly 0.1: not below it
+    (0.02, (-2.0, 0.0), 0.25, 2.0),   # surprise 0.04
+    (0.15, (-2.0, 0.0), 0.25, 1.0),   # surprise 0.3, step 0.25: keep mu
+    (0.18, (-2.0, 0.0), 0.3, 1.0),    # step exactly 0.3: not long
+    (0.036, (-2.0, 0.0), 0.06, 1.0),  # step exactly 0.06: not short
+    (0.03, (-2.0, 0.0), 0.05, 2.0),   # short step, surprise 0.3
+    (0.5, (1.0, 1.0), 0.2, 2.0),      # the model predicted an increase: surprise 0
+    (0.03, (-2.0, 4.0), 0.25, 1.0),   # the quadratic term counts: 0.03 / 0.25 = 0.12
+    (0.03, (-2.0, 0.0), 0.25, 2.0),   # ... without it 0.03 / 0.5 = 0.06
+]
+
+
+@pytest.mark.parametrize("improvement,expected,step,factor", REGULARIZATION_RULE)
+def test_regularization_rule(improvement, expected, step, factor):
+    assert regularization_factor(improvement, np.array(expected), step) == factor

@@ -147,6 +147,31 @@ def feedback(tangent, u, ref_qpos, ref_qvel, ref_act, gain, qpos, qvel, act, sca
     return np.minimum(np.maximum(out, lower), upper)
 
 
+def regularization_factor(improvement: float, expected: np.ndarray, step: float) -> float:
+    """How the line search's outcome scales the regularisation (MJPC's rule).
+
+    Args:
+        improvement: actual decrease of the return (nominal minus published).
+        expected: the backward pass's ``(2,)`` expected-change terms.
+        step: the accepted step size (0 when the nominal was kept).
+
+    Returns:
+        ``4`` without an improvement; ``1/2`` when the model predicted well (actual over expected
+        decrease above 0.5) or the step was long (> 0.3); ``2`` when it predicted badly (< 0.1)
+        or the step was short (< 0.06); else ``1``.
+    """
+    predicted = -(step * expected[0] + step * step * expected[1])
+    # (MJPC clips this ratio to [0, 2]; the thresholds below make the clip irrelevant.)
+    surprise = improvement / predicted if predicted > 0 else 0.0
+    if not (improvement > 0 and step > 0):
+        return _MU_FACTOR**2
+    if surprise > 0.5 or step > 0.3:
+        return 1.0 / _MU_FACTOR
+    if surprise < 0.1 or step < 0.06:
+        return _MU_FACTOR
+    return 1.0
+
+
 class ILQGPlanner(Planner):
     """iLQG over direct (per-knot) actions with feedback."""
 
@@ -256,15 +281,9 @@ class ILQGPlanner(Planner):
         else:  # nothing improved (or all failed): keep the nominal
             source, index, source_ev, step = nominal, best, ev, 0.0
         best_return = float(source_ev.returns[index])
-        improvement = nominal_return - best_return
-        expected = -(step * bp.expected[0] + step * step * bp.expected[1])
-        surprise = min(max(improvement / expected, 0.0), 2.0) if expected > 0 else 0.0
-        if not (improvement > 0 and step > 0):
-            self._scale_regularization(_MU_FACTOR**2)
-        elif surprise > 0.5 or step > 0.3:
-            self._scale_regularization(1.0 / _MU_FACTOR)
-        elif surprise < 0.1 or step < 0.06:
-            self._scale_regularization(_MU_FACTOR)
+        factor = regularization_factor(nominal_return - best_return, bp.expected, step)
+        if factor != 1.0:
+            self._scale_regularization(factor)
 
         # 5. Publish the winner with the new gains.
         win = source.row(index)
@@ -280,4 +299,4 @@ class ILQGPlanner(Planner):
                            phases["nominal"] + phases["linesearch"], phases)
 
 
-__all__ = ["FeedbackPolicy", "ILQGPlanner", "ILQGSettings"]
+__all__ = ["FeedbackPolicy", "ILQGPlanner", "ILQGSettings", "regularization_factor"]
