@@ -1,0 +1,265 @@
+"""The Zenoh adapter's own logic, in process: what it declares, publishes and accepts.
+
+``test_stream.py`` runs the adapter for real (a server subprocess, Zenoh on loopback). Here the
+same :class:`~recede.server.stream.AgentStreams` runs against a recording stand-in for the Zenoh
+session, so every branch (watched or not, good and bad input, closing) is checked exactly and in
+this process, with the real agent behind it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import make_task, point_xml
+from recede.server import wire
+from recede.server.agent import Agent
+from recede.server.stream import STREAM_TYPES, AgentStreams
+from recede.server.zenoh_config import INPUT_STATE, OUTPUT_STREAMS
+from recede.v1 import agent_pb2 as pb
+from recede.v1 import stream_pb2 as spb
+
+KEY = "recede/test/a1"
+# A hang guard for the publishing thread (it publishes within milliseconds).
+DEADLINE_S = 30.0
+
+
+class _Matching:
+    def __init__(self):
+        self.matching = False
+
+
+class _Publisher:
+    """Records what is put, and whether anyone is (said to be) subscribed."""
+
+    def __init__(self, key: str, options: dict):
+        self.key, self.options = key, options
+        self.matching_status = _Matching()
+        self.payloads: list[bytes] = []
+        self.undeclared = False
+        self.put_event = threading.Condition()
+
+    def put(self, payload: bytes) -> None:
+        assert isinstance(payload, bytes)
+        with self.put_event:
+            self.payloads.append(payload)
+            self.put_event.notify_all()
+
+    def undeclare(self) -> None:
+        self.undeclared = True
+
+    def wait_for(self, count: int) -> list[bytes]:
+        with self.put_event:
+            assert self.put_event.wait_for(lambda: len(self.payloads) >= count, DEADLINE_S), (
+                f"{self.key}: {len(self.payloads)} of {count} payloads")
+            return list(self.payloads)
+
+
+class _Declared:
+    def __init__(self, key: str, callback=None):
+        self.key, self.callback, self.undeclared = key, callback, False
+
+    def undeclare(self) -> None:
+        self.undeclared = True
+
+
+class _Liveliness:
+    def __init__(self, session):
+        self._session = session
+
+    def declare_token(self, key: str) -> _Declared:
+        token = _Declared(key)
+        self._session.tokens.append(token)
+        return token
+
+
+class _Session:
+    """The part of ``zenoh.Session`` the adapter uses, recording every declaration."""
+
+    def __init__(self):
+        self.publishers: dict[str, _Publisher] = {}
+        self.subscribers: list[_Declared] = []
+        self.tokens: list[_Declared] = []
+
+    def declare_publisher(self, key: str, **options) -> _Publisher:
+        self.publishers[key] = _Publisher(key, options)
+        return self.publishers[key]
+
+    def declare_subscriber(self, key: str, callback) -> _Declared:
+        sub = _Declared(key, callback)
+        self.subscribers.append(sub)
+        return sub
+
+    def liveliness(self) -> _Liveliness:
+        return _Liveliness(self)
+
+
+class _Payload:
+    def __init__(self, data: bytes):
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class _Sample:
+    def __init__(self, data: bytes):
+        self.payload = _Payload(data)
+
+
+@pytest.fixture
+def streamed():
+    session = _Session()
+    agent = Agent(make_task(point_xml()), nthread=0)
+    streams = AgentStreams(session, KEY, agent)
+    yield session, agent, streams
+    if not streams._closed:
+        streams.close()
+    agent.close()
+
+
+def _pub(session: _Session, name: str) -> _Publisher:
+    return session.publishers[f"{KEY}/{name}"]
+
+
+def _watch(session: _Session, *names: str) -> None:
+    for name in names:
+        _pub(session, name).matching_status.matching = True
+
+
+def _push(session: _Session, data: bytes) -> None:
+    (sub,) = session.subscribers
+    sub.callback(_Sample(data))
+
+
+def test_declarations(streamed):
+    session, agent, streams = streamed
+    assert set(session.publishers) == {f"{KEY}/{name}" for name in OUTPUT_STREAMS}
+    for name in OUTPUT_STREAMS:
+        options = _pub(session, name).options
+        assert str(options["encoding"]) == (
+            f"application/protobuf;{STREAM_TYPES[name].DESCRIPTOR.full_name}")
+        assert options["congestion_control"] == zenoh.CongestionControl.DROP
+        fast = name in ("state", "action", "status")
+        assert options["express"] is fast, name
+        assert options["priority"] == (zenoh.Priority.INTERACTIVE_HIGH if fast
+                                       else zenoh.Priority.DATA), name
+    assert [s.key for s in session.subscribers] == [f"{KEY}/{INPUT_STATE}"]
+    assert [t.key for t in session.tokens] == [KEY]
+
+
+def test_unwatched_streams_publish_nothing(streamed):
+    session, agent, _ = streamed
+    agent.set_state(qvel=[0.1, 0.0])
+    agent.planner_step()
+    agent.step()
+    assert all(not p.payloads for p in session.publishers.values())
+
+
+def test_state_and_action_after_each_state_change(streamed):
+    session, agent, _ = streamed
+    _watch(session, "state", "action")
+    state = agent.set_state(qpos=[0.1, 0.2])
+    (payload,) = _pub(session, "state").payloads
+    assert payload == wire.state_message(state).SerializeToString()
+    (action,) = _pub(session, "action").payloads
+    sample = spb.ActionSample.FromString(action)
+    assert sample.time == state.time and sample.iteration == 0
+    assert sample.sequence == agent.sequence
+    np.testing.assert_array_equal(sample.action, agent.get_action())
+    # Only the action watched: the state is not built.
+    _pub(session, "state").matching_status.matching = False
+    agent.step()
+    assert len(_pub(session, "state").payloads) == 1 and len(_pub(session, "action").payloads) == 2
+
+
+def test_iteration_streams(streamed):
+    session, agent, _ = streamed
+    _watch(session, "plan", "traces", "costs", "stats", "action")
+    stats = agent.planner_step()
+    plan = spb.Plan.FromString(_pub(session, "plan").wait_for(1)[0])
+    traj = agent.best_trajectory()
+    assert plan.iteration == stats.iteration == 1 and plan.total_return == traj.total_return
+    np.testing.assert_array_equal(wire.array(plan.actions), traj.actions)
+    traces = spb.Traces.FromString(_pub(session, "traces").wait_for(1)[0])
+    assert list(traces.names) == ["trace0"]
+    np.testing.assert_array_equal(wire.array(traces.candidates), agent.planner.candidate_traces())
+    costs = spb.Costs.FromString(_pub(session, "costs").wait_for(1)[0])
+    assert list(costs.terms) == ["Position", "Control"]
+    np.testing.assert_array_equal(costs.weights, agent.config.weights)
+    got = pb.PlannerStats.FromString(_pub(session, "stats").wait_for(1)[0])
+    assert got.iterations == 1 and got.best_return == stats.best_return
+    action = spb.ActionSample.FromString(_pub(session, "action").wait_for(1)[0])
+    assert action.iteration == 1
+    np.testing.assert_array_equal(action.action, agent.get_action())
+
+
+def test_iteration_streams_only_when_watched(streamed):
+    session, agent, _ = streamed
+    _watch(session, "stats")
+    agent.planner_step()
+    _pub(session, "stats").wait_for(1)
+    agent.planner_step()
+    _pub(session, "stats").wait_for(2)
+    for name in ("plan", "traces", "costs", "action", "state", "status"):
+        assert not _pub(session, name).payloads, name
+
+
+def test_a_pushed_state_is_set(streamed):
+    session, agent, _ = streamed
+    _push(session, pb.State(time=2.5, qpos=[0.3, -0.1], qvel=[1.0, 2.0]).SerializeToString())
+    assert agent.state.time == 2.5
+    np.testing.assert_array_equal(agent.state.qpos, [0.3, -0.1])
+    np.testing.assert_array_equal(agent.state.qvel, [1.0, 2.0])
+    assert not _pub(session, "status").payloads
+
+
+@pytest.mark.parametrize("data,message", [
+    (b"\xff\xff\xff", "payload is not a serialised recede.v1.State"),
+    (pb.State(qpos=[1.0, 2.0, 3.0]).SerializeToString(), "qpos: expected 2 values"),
+    (pb.State(qvel=[float("nan"), 0.0]).SerializeToString(), "qvel: values must be finite"),
+])
+def test_bad_input_is_reported_and_the_state_kept(streamed, data, message, caplog):
+    session, agent, _ = streamed
+    before = agent.state
+    with caplog.at_level(logging.WARNING, logger="recede.server"):
+        _push(session, data)
+    assert agent.state is before
+    (payload,) = _pub(session, "status").payloads
+    status = spb.Status.FromString(payload)
+    assert status.level == spb.Status.ERROR and status.key == f"{KEY}/{INPUT_STATE}"
+    assert status.message.startswith(f"{KEY}/{INPUT_STATE}: rejected: ") and message in status.message
+    assert message in caplog.text
+
+
+def test_a_bug_behind_the_input_is_logged_and_survived(streamed, monkeypatch, caplog):
+    session, agent, _ = streamed
+
+    def broken(**kwargs):
+        raise RuntimeError("set_state bug")
+
+    monkeypatch.setattr(agent, "set_state", broken)
+    with caplog.at_level(logging.ERROR, logger="recede.server"):
+        _push(session, pb.State(qpos=[0.0, 0.0]).SerializeToString())
+    assert "set_state bug" in caplog.text and f"{KEY}/{INPUT_STATE} failed" in caplog.text
+    assert not _pub(session, "status").payloads  # not the client's fault: no status
+
+
+def test_close_undeclares_everything_and_stops_listening(streamed):
+    session, agent, streams = streamed
+    _watch(session, *OUTPUT_STREAMS)
+    streams.close()
+    assert all(p.undeclared for p in session.publishers.values())
+    assert all(s.undeclared for s in session.subscribers + session.tokens)
+    assert not streams._thread.is_alive()
+    agent.set_state(qvel=[0.5, 0.5])
+    agent.planner_step()
+    assert all(not p.payloads for p in session.publishers.values())
+    # Input that was already in flight when closing is ignored.
+    before = agent.state
+    session.subscribers[0].callback(_Sample(pb.State(qpos=[0.2, 0.2]).SerializeToString()))
+    assert agent.state is before
