@@ -119,13 +119,19 @@ def markdown(rows: Sequence[dict], host: dict, date: str) -> list[str]:
     return lines
 
 
-def write_section(path: Path, lines: Sequence[str]) -> None:
-    """Replaces (or appends) the bench section of a markdown file."""
+def write_section(path: Path, lines: Sequence[str], begin: str = BEGIN, end: str = END) -> None:
+    """Replaces (or appends) a marked section of a markdown file (default: the task bench's).
+
+    Args:
+        path: the markdown file (created if missing).
+        lines: the section, its ``begin`` and ``end`` marker lines included.
+        begin, end: the markers that delimit the section in the file.
+    """
     text = path.read_text() if path.exists() else "# Benchmarks\n"
     section = "\n".join(lines)
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        text = head + section + rest.split(END, 1)[1]
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        text = head + section + rest.split(end, 1)[1]
     else:
         text = text.rstrip("\n") + "\n\n" + section + "\n"
     path.write_text(text)
