@@ -450,7 +450,15 @@ def main() -> int:
 
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
-    Path(args.output).write_text(_markdown(results))
+    output = Path(args.output)
+    # The mutation section comes from its own, much longer run: carry it over.
+    begin, end = "<!-- recede mutation: begin -->", "<!-- recede mutation: end -->"
+    previous = output.read_text() if output.exists() else ""
+    text = _markdown(results)
+    if begin in previous and end in previous:
+        kept = begin + previous.split(begin, 1)[1].split(end, 1)[0] + end
+        text = text.rstrip("\n") + "\n\n" + kept + "\n"
+    output.write_text(text)
     print(f"wrote {args.output} and {args.json}", file=sys.stderr)
     return 0
 

@@ -22,22 +22,10 @@ from test_derivatives import ARM_XML, ArmTask
 
 
 def test_feedback_policy_action_formula():
-    task = make_task(ARM_XML, ArmTask)
-    model = task.model
-    rng = np.random.default_rng(0)
-    T, nx, nu = 4, 2 * model.nv + model.na, model.nu
-    times = 1.0 + 0.1 * np.arange(T)
-    qpos = np.empty((T, model.nq))
-    for t in range(T):
-        q = np.zeros(model.nq)
-        q[0] = 1.0
-        mujoco.mj_integratePos(model, q, rng.normal(size=model.nv) * 0.3, 1.0)
-        qpos[t] = q
-    qvel, act = rng.normal(size=(T, model.nv)), rng.normal(size=(T, model.na))
-    actions, gains = rng.uniform(-0.5, 0.5, size=(T - 1, nu)), rng.normal(size=(T - 1, nu, nx))
+    times = 1.0 + 0.1 * np.arange(4)
+    model, policy, (qpos, qvel, act, actions, gains) = _arm_policy(times, 0, 0.3, 0.5)
+    rng = np.random.default_rng(100)
     lo, hi = model.actuator_ctrlrange.T
-    policy = FeedbackPolicy(DofPerturbation(model), times, qpos, qvel, act, actions, gains,
-                            Interpolation.LINEAR, lo, hi)
     # At a knot time the references are the knot's values exactly.
     state_q = qpos[1].copy()
     mujoco.mj_integratePos(model, state_q, rng.normal(size=model.nv) * 0.05, 1.0)
@@ -134,20 +122,21 @@ def test_regularization_schedule():
     assert (planner.regularization, planner._rate) == (1.0, 1.0)
 
 
-def _arm_policy(times):
+def _arm_policy(times, seed=1, spread=0.5, action_range=0.9):
     """A FeedbackPolicy on the arm (ball joint, then hinge and slide; one activation)."""
     task = make_task(ARM_XML, ArmTask)
     model = task.model
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(seed)
     T, nx, nu = len(times), 2 * model.nv + model.na, model.nu
     qpos = np.empty((T, model.nq))
     for t in range(T):
         q = np.zeros(model.nq)
         q[0] = 1.0
-        mujoco.mj_integratePos(model, q, rng.normal(size=model.nv) * 0.5, 1.0)
+        mujoco.mj_integratePos(model, q, rng.normal(size=model.nv) * spread, 1.0)
         qpos[t] = q
     qvel, act = rng.normal(size=(T, model.nv)), rng.normal(size=(T, model.na))
-    actions, gains = rng.uniform(-0.9, 0.9, size=(T - 1, nu)), rng.normal(size=(T - 1, nu, nx))
+    actions = rng.uniform(-action_range, action_range, size=(T - 1, nu))
+    gains = rng.normal(size=(T - 1, nu, nx))
     lo, hi = model.actuator_ctrlrange.T
     policy = FeedbackPolicy(DofPerturbation(model), times, qpos, qvel, act, actions, gains,
                             Interpolation.LINEAR, lo, hi)

@@ -9,6 +9,7 @@ import grpc
 import numpy as np
 import pytest
 from conftest import wait_until
+from test_user_tasks import SLIDER_XML
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from recede.server.serve import SERVICE_NAME, create_server
@@ -425,21 +426,7 @@ class Misshapen(Task):
         return np.zeros(rollout.shape + (1,))
 '''
 
-BROKEN_SLIDER_XML = """
-<mujoco model="status_slider">
-  <worldbody>
-    <body name="mass"><joint name="x" type="slide" axis="1 0 0" damping="1"/>
-      <geom type="sphere" size="0.05"/></body>
-  </worldbody>
-  <actuator><motor name="push" joint="x" ctrlrange="-1 1"/></actuator>
-  <custom><numeric name="agent_horizon" data="0.3"/></custom>
-  <sensor>
-    <user name="Position" dim="1" user="0 1 0 10"/>
-    <user name="Control" dim="1" user="0 0.01 0 1"/>
-  </sensor>
-  <keyframe><key name="home" qpos="0.5"/></keyframe>
-</mujoco>
-"""
+BROKEN_SLIDER_XML = SLIDER_XML.replace('model="slider"', 'model="status_slider"')
 
 # The status server holds its three agents plus one filler: the RESOURCE_EXHAUSTED row fills it.
 STATUS_MAX_AGENTS = 4
