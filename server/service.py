@@ -52,28 +52,38 @@ class ResourceExhaustedError(Exception):
     """The server holds as many agents as it may."""
 
 
+def _call(method: Callable, self, request, context):
+    """Runs one RPC handler, mapping engine errors to gRPC status codes.
+
+    A plain function called on every request (rather than logic inside the decorator's closure)
+    so that each request runs the mapping as it is now, which is also what mutation testing
+    needs to see a change to it.
+    """
+    try:
+        return method(self, request, context)
+    except NotFoundError as e:
+        context.abort(grpc.StatusCode.NOT_FOUND, str(e))
+    except OutOfRangeError as e:
+        context.abort(grpc.StatusCode.OUT_OF_RANGE, str(e))
+    except (InvalidArgumentError, TaskSpecError, SettingsError) as e:
+        context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+    except FailedPreconditionError as e:
+        context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+    except ResourceExhaustedError as e:
+        context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e))
+    except NotImplementedError as e:
+        context.abort(grpc.StatusCode.UNIMPLEMENTED, str(e))
+    except Exception as e:  # a bug: report it, keep serving
+        log.exception("%s failed", method.__name__)
+        context.abort(grpc.StatusCode.INTERNAL, f"{type(e).__name__}: {e}")
+
+
 def _rpc(method: Callable) -> Callable:
     """Maps engine errors to gRPC status codes; never lets an exception kill the server."""
 
     @functools.wraps(method)
     def wrapper(self, request, context):
-        try:
-            return method(self, request, context)
-        except NotFoundError as e:
-            context.abort(grpc.StatusCode.NOT_FOUND, str(e))
-        except OutOfRangeError as e:
-            context.abort(grpc.StatusCode.OUT_OF_RANGE, str(e))
-        except (InvalidArgumentError, TaskSpecError, SettingsError) as e:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
-        except FailedPreconditionError as e:
-            context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
-        except ResourceExhaustedError as e:
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e))
-        except NotImplementedError as e:
-            context.abort(grpc.StatusCode.UNIMPLEMENTED, str(e))
-        except Exception as e:  # a bug: report it, keep serving
-            log.exception("%s failed", method.__name__)
-            context.abort(grpc.StatusCode.INTERNAL, f"{type(e).__name__}: {e}")
+        return _call(method, self, request, context)
 
     return wrapper
 

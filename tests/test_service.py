@@ -633,13 +633,14 @@ def test_every_status_code_over_a_real_request(status_env, monkeypatch, via, cod
 
 
 def test_every_mapping_of_the_adapter_has_a_row():
-    # Reads the mapping out of _rpc itself: a new except clause or status code needs a row.
+    # Reads the mapping out of the adapter itself: a new except clause or status code needs a
+    # row.
     import inspect
     import re
 
     from recede.server import service
 
-    source = inspect.getsource(service._rpc)
+    source = inspect.getsource(service._call)
     codes = set(re.findall(r"grpc\.StatusCode\.(\w+)", source))
     caught = {name.strip() for group in re.findall(r"except \(?([\w, ]+?)\)? as e", source)
               for name in group.split(",")}
