@@ -22,6 +22,7 @@ planner iteration, in order, on the thread that caused it.
 
 from __future__ import annotations
 
+import collections
 import copy
 import logging
 import math
@@ -273,8 +274,8 @@ class Agent:
 
     @property
     def planning(self) -> bool:
-        """Whether background planning is running."""
-        return self._background is not None
+        """Whether background planning is running (False once an iteration failed)."""
+        return self._background is not None and self._background.alive
 
     def start_planning(self) -> None:
         """Plans continuously in a background thread from the latest state (idempotent).
@@ -285,6 +286,8 @@ class Agent:
         over gRPC from p50 3.0-4.4 / p99 11-14 ms to p50 1.7-2.1 / p99 8.6-9.5 ms, for 25-35 %
         fewer iterations per second.
         """
+        if self._background is not None and not self._background.alive:
+            self.stop_planning()  # an iteration failed: start over
         if self._background is None:
             self.planner.problem.engine.reserve_cpus(BACKGROUND_RESERVED_CPUS)
             self._background = _BackgroundPlanner(self)
@@ -671,31 +674,44 @@ class Agent:
 
 
 class _BackgroundPlanner:
-    """A thread that runs planner iterations back to back until stopped."""
+    """A thread that runs planner iterations back to back until stopped (or an iteration fails).
+
+    ``rate()`` counts the iterations that ended within the last second. An iteration that raises
+    ends the thread: the error is logged and kept in ``error``, and the agent stops reporting
+    that it plans.
+    """
 
     def __init__(self, agent: Agent):
         self._agent = agent
         self._stop = threading.Event()
-        self._times: list[float] = []
+        self._times: collections.deque[float] = collections.deque()  # ends of recent iterations
+        self._times_lock = threading.Lock()
         self.error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name="recede-planner", daemon=True)
         self._thread.start()
+
+    @property
+    def alive(self) -> bool:
+        """Whether the planning thread still runs."""
+        return self._thread.is_alive()
 
     def _run(self) -> None:
         try:
             while not self._stop.is_set():
                 self._agent.planner_step()
                 now = time.perf_counter()
-                self._times.append(now)
-                if len(self._times) > 1000:
-                    del self._times[:500]
-        except BaseException as e:  # surfaced through stats; the server keeps running
+                with self._times_lock:
+                    self._times.append(now)
+                    while now - self._times[0] > 1.0:
+                        self._times.popleft()
+        except BaseException as e:  # the server keeps running; the agent stops planning
+            log.exception("background planning stopped: an iteration failed")
             self.error = e
 
     def rate(self) -> float:
         now = time.perf_counter()
-        recent = [t for t in self._times[-1000:] if now - t <= 1.0]
-        return float(len(recent))
+        with self._times_lock:
+            return float(sum(1 for t in self._times if now - t <= 1.0))
 
     def stop(self) -> None:
         self._stop.set()

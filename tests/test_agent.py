@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 
@@ -12,6 +13,8 @@ import pytest
 from conftest import PointTask, make_task, point_xml
 from recede.server.agent import _MAX_AVERAGING_STEPS, Agent
 from recede.server.errors import InvalidArgumentError, NotFoundError, OutOfRangeError
+from recede.server.rollout import available_cpus
+from recede.server.state import State
 
 PARAMS = """
 <numeric name="residual_Goal" data="0.5 -1 1"/>
@@ -319,9 +322,9 @@ def test_background_rate_counts_the_last_second(agent, monkeypatch):
         background = agent._background
         agent.stop_planning()
     now = 1000.0
-    background._times = [now - 3.0, now - 1.5, now - 0.9, now - 0.2, now - 0.01]
+    background._times = [now - 3.0, now - 1.5, now - 1.0, now - 0.9, now - 0.2, now - 0.01]
     monkeypatch.setattr(agent_module.time, "perf_counter", lambda: now)
-    assert background.rate() == 3.0
+    assert background.rate() == 4.0  # 1 s ago counts
 
 
 def test_update_is_atomic(agent):
@@ -504,3 +507,373 @@ def test_get_action_argument_checks(agent):
     with pytest.raises(InvalidArgumentError, match="averaging_duration: at most"):
         agent.get_action(averaging_duration=(_MAX_AVERAGING_STEPS + 1) * dt)
     agent.get_action(averaging_duration=_MAX_AVERAGING_STEPS * dt)  # the bound itself is allowed
+
+
+# -- pinned contracts: seeds, listeners, messages, averaging, background thread ------------------
+
+# Actions of one plan compared across agents: the same seed must give bit-identical plans.
+_PLAN_TIMES = np.linspace(0.0, 0.5, 11)
+
+
+def _plan(agent):
+    """The agent's plan sampled at fixed times after one planner iteration."""
+    agent.planner_step()
+    return agent.planner.policy.actions(_PLAN_TIMES)
+
+
+def test_default_seed_is_zero_and_the_seed_changes_the_plan():
+    default = _plan(Agent(make_task(point_xml()), nthread=0))
+    zero = _plan(Agent(make_task(point_xml()), nthread=0, seed=0))
+    one = _plan(Agent(make_task(point_xml()), nthread=0, seed=1))
+    np.testing.assert_array_equal(default, zero)
+    assert not np.array_equal(zero, one)
+
+
+class _RandomTransition(PointTask):
+    """A task whose transition draws from its generator and records each draw and model."""
+
+    def __init__(self, model, spec):
+        super().__init__(model, spec)
+        self.draws, self.models = [], []
+
+    def transition(self, model, data, params, rng):
+        self.draws.append(rng.random())
+        self.models.append(model)
+        return params.mode_index
+
+
+def test_transition_randomness_is_seeded_and_gets_the_plant_model():
+    agents = [Agent(make_task(point_xml(), _RandomTransition), nthread=0, seed=s)
+              for s in (3, 3, 4)]
+    for agent in agents:
+        agent.set_state(qvel=[0.1, 0.0])
+        agent.step()
+        assert all(m is agent.model for m in agent.task.models)
+    same, again, other = (a.task.draws for a in agents)
+    assert len(same) == 2 and same == again and same != other
+
+
+def test_set_planner_seeds_the_new_planner_from_the_agent_seed():
+    plans = []
+    for seed in (5, 5, 6):
+        agent = Agent(make_task(point_xml()), nthread=0, seed=seed)
+        agent.set_planner("sampling")
+        plans.append(_plan(agent))
+    np.testing.assert_array_equal(plans[0], plans[1])
+    assert not np.array_equal(plans[0], plans[2])
+
+
+def test_set_planner_starts_the_new_plan_from_the_plant_ctrl(agent):
+    agent.planner_step()
+    applied = agent.get_action()  # the action step applies (sampling plans are open loop)
+    agent.step()
+    assert np.any(applied != 0.0)
+    agent.set_planner("sampling")
+    for t in (agent.state.time, agent.state.time + 1.0):
+        np.testing.assert_array_equal(agent.get_action(time=t), applied)
+
+
+def test_nthread_fixes_the_rollout_threads():
+    # More threads than CPUs: only a fixed count can choose it (timing never exceeds the CPUs).
+    n = available_cpus() + 1
+    agent = Agent(make_task(point_xml()), nthread=n)
+    agent.planner_step()
+    threads = {e.threads for e in agent.planner.problem.engine.executions.values()}
+    assert n in threads
+
+
+def test_stop_planning_lifts_the_cpu_reserve(agent):
+    engine = agent.planner.problem.engine
+    before = engine._ncpu
+    counter = _IterationCounter(1)
+    agent.add_listener(counter)
+    agent.start_planning()
+    try:
+        assert counter.reached.wait(_BACKGROUND_DEADLINE_S)
+    finally:
+        agent.stop_planning()
+    assert engine._ncpu == before
+
+
+def test_planner_settings_use_full_numeric_names(agent):
+    settings = agent.planner_settings()
+    assert settings["agent_horizon"] == (0.5,) and settings["agent_timestep"] == (0.01,)
+    assert settings["sampling_trajectories"] == (8.0,) and settings["task_risk"] == (0.0,)
+
+
+class _Recorder:
+    """An agent listener recording every call with its arguments."""
+
+    def __init__(self):
+        self.calls = []
+
+    def on_state(self, agent, state, sequence):
+        self.calls.append(("on_state", agent, state, sequence))
+
+    def on_iteration(self, agent, stats):
+        self.calls.append(("on_iteration", agent, stats))
+
+
+def test_listeners_get_the_agent_the_state_and_the_sequence(agent):
+    kept, removed = _Recorder(), _Recorder()
+    agent.add_listener(kept)
+    agent.add_listener(removed)
+    agent.remove_listener(removed)
+    expected = []
+    for change in (lambda: agent.set_state(qvel=[0.1, 0.0]), agent.step,
+                   lambda: agent.update(cost_weights={"Control": 1.0}), agent.reset):
+        change()
+        expected.append(("on_state", agent, agent.state, agent.sequence))
+    stats = agent.planner_step()
+    expected.append(("on_iteration", agent, stats))
+    assert len(kept.calls) == len(expected) and removed.calls == []
+    for got, want in zip(kept.calls, expected):
+        assert got[0] == want[0] and got[1] is agent and got[2] is want[2] and got[3:] == want[3:]
+
+
+def test_a_fresh_agent_has_had_one_state_change():
+    assert Agent(make_task(point_xml()), nthread=0).sequence == 1  # the initial reset
+
+
+def test_a_failing_listener_is_logged_by_class_and_method(agent, caplog):
+    class Broken:
+        def on_state(self, agent, state, sequence):
+            raise RuntimeError("listener bug")
+
+        def on_iteration(self, agent, stats):
+            raise RuntimeError("listener bug")
+
+    agent.add_listener(Broken())
+    agent.set_state(qvel=[0.2, 0.0])
+    agent.planner_step()
+    messages = [r.getMessage() for r in caplog.records]
+    assert "agent listener Broken.on_state failed" in messages
+    assert "agent listener Broken.on_iteration failed" in messages
+
+
+def _exactly(message):
+    """A ``pytest.raises`` pattern matching ``message`` and nothing more."""
+    return "^" + re.escape(message) + "$"
+
+
+def test_unknown_setting_message_lists_what_overrides_take():
+    with pytest.raises(InvalidArgumentError, match=_exactly(
+            "unknown setting 'cem_elites': overrides take agent_*, task_risk or a planner's "
+            "settings (sampling_*, gradient_*, ilqg_*)")):
+        Agent(make_task(point_xml()), nthread=0, settings={"cem_elites": 3})
+
+
+def test_a_setting_without_a_number_is_invalid():
+    with pytest.raises(InvalidArgumentError, match="setting 'task_risk' takes one finite"):
+        Agent(make_task(point_xml()), nthread=0, settings={"task_risk": None})
+
+
+@pytest.mark.parametrize("call,error,message", [
+    ({"state": {"a": 1, "b": 2}}, InvalidArgumentError, "state: unknown field(s) a, b"),
+    ({"mocap": {"x": ([0, 0, 0], None)}}, NotFoundError,
+     "mocap body 'x' not found; available: goal"),
+    ({"mocap": {"goal": ([0, 0], None)}}, InvalidArgumentError,
+     "mocap['goal'].pos: expected 3 values (shape (3,)), got shape (2,)"),
+    ({"mocap": {"goal": (None, [1, 0, 0])}}, InvalidArgumentError,
+     "mocap['goal'].quat: expected 4 values (shape (4,)), got shape (3,)"),
+    ({"state": {"mocap_quat": [[0, 0, 0, 0]]}}, InvalidArgumentError,
+     "mocap_quat: quaternions must be non-zero"),
+    ({"state": {"userdata": "ab"}}, InvalidArgumentError, "userdata: expected numbers, got str"),
+    ({"state": {"mocap_pos": [[0.0], [0.1], [0.2]]}}, InvalidArgumentError,
+     "mocap_pos: expected 3 values (shape (1, 3)), got shape (3, 1)"),
+])
+def test_update_error_messages(agent, call, error, message):
+    before = agent.state
+    with pytest.raises(error, match=_exactly(message)):
+        agent.update(**call)
+    _same_state(agent.state, before)
+
+
+def test_averaging_bound_message_names_the_bound(agent):
+    with pytest.raises(InvalidArgumentError, match=_exactly(
+            "averaging_duration: at most 1000 s (100000 plant steps), got 2000.0")):
+        agent.get_action(averaging_duration=2000.0)
+
+
+def test_update_accepts_every_state_field(agent):
+    state = agent.update(state={"time": 1.5, "qpos": [0.1, 0.2], "qvel": [0.3, 0.4], "act": [],
+                                "mocap_pos": [[0.0, 0.1, 0.2]], "mocap_quat": [[0, 2, 0, 0]],
+                                "userdata": [7, 8]})
+    assert state.time == 1.5
+    np.testing.assert_array_equal(state.qvel, [0.3, 0.4])
+    np.testing.assert_array_equal(state.mocap_pos, [[0.0, 0.1, 0.2]])
+    np.testing.assert_array_equal(state.mocap_quat, [[0, 1, 0, 0]])
+    np.testing.assert_array_equal(state.userdata, [7, 8])
+
+
+def test_update_moves_only_the_named_mocap_body():
+    xml = point_xml().replace(
+        '<body name="goal" mocap="true"',
+        '<body name="other" mocap="true" pos="-0.3 0 0.1"><geom type="sphere" size="0.01"/>'
+        '</body><body name="goal" mocap="true"')
+    agent = Agent(make_task(xml), nthread=0)
+    before = agent.state.mocap_pos.copy()
+    state = agent.update(mocap={"goal": ([0.4, 0.4, 0.4], [0, 1, 0, 0])})
+    goal = agent.model.body_mocapid[mujoco.mj_name2id(agent.model, mujoco.mjtObj.mjOBJ_BODY,
+                                                      "goal")]
+    np.testing.assert_array_equal(state.mocap_pos[goal], [0.4, 0.4, 0.4])
+    np.testing.assert_array_equal(state.mocap_pos[1 - goal], before[1 - goal])
+    np.testing.assert_array_equal(state.mocap_quat[1 - goal], [1, 0, 0, 0])
+
+
+def test_task_risk_setting_keeps_default_weights_and_parameters():
+    agent = Agent(make_task(point_xml(custom=PARAMS)), nthread=0, settings={"task_risk": 0.5})
+    assert agent.cost_weights == {"Position": 10.0, "Control": 0.1}
+    assert agent.task_parameters() == {"Goal": 0.5, "Gait": "Trot"}
+    agent.set_cost_weights({"Control": 1.0}, reset_to_defaults=True)
+    assert agent.config.risk == 0.5  # resetting weights keeps the risk
+
+
+def test_set_cost_weights_keeps_the_other_weights_by_default(agent):
+    agent.set_cost_weights({"Position": 3.0})
+    agent.set_cost_weights({"Control": 0.5})
+    assert agent.cost_weights == {"Position": 3.0, "Control": 0.5}
+
+
+def test_agent_integrator_zero_is_applied_to_the_planning_model():
+    xml = point_xml().replace('<option timestep="0.01">', '<option timestep="0.01" '
+                              'integrator="RK4">')
+    euler = Agent(make_task(xml), nthread=0, settings={"agent_integrator": 0})
+    assert euler.planning_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    assert euler.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+    kept = Agent(make_task(xml), nthread=0)  # -1 keeps the model's
+    assert kept.planning_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
+
+
+class _StubPolicy:
+    """A policy recording every ``action`` call; its action depends on the time and state."""
+
+    def __init__(self, uses_state):
+        self.uses_state = uses_state
+        self.calls = []
+
+    def action(self, t, state=None):
+        self.calls.append((t, state))
+        x = 0.0 if state is None else state.qpos[0]
+        return np.array([np.clip(0.5 - 3.0 * x, -1, 1), np.clip(10.0 * t, -2, 2)])
+
+    def actions(self, times):
+        return np.zeros((len(times), 2))
+
+
+@pytest.mark.parametrize("uses_state", [True, False])
+def test_step_passes_the_state_only_to_feedback_policies(agent, uses_state):
+    stub = _StubPolicy(uses_state)
+    agent.planner._policy = stub
+    agent.set_state(time=0.1, qpos=[0.2, 0.0])
+    before = agent.state
+    agent.step()
+    ((t, state),) = stub.calls
+    assert t == before.time
+    if uses_state:
+        _same_state(state, before)
+    else:
+        assert state is None
+
+
+def test_feedback_averaging_is_the_exact_closed_loop_mean(agent):
+    stub = _StubPolicy(True)
+    agent.planner._policy = stub
+    start = agent.set_state(time=0.1, qpos=[0.2, 0.0])
+    steps = 5
+    data = mujoco.MjData(agent.model)
+    start.to_data(data)
+    times, actions = [], []
+    for _ in range(steps):
+        times.append(data.time)
+        a = _StubPolicy(True).action(data.time, State.from_data(data))
+        actions.append(a)
+        data.ctrl[:] = a
+        mujoco.mj_step(agent.model, data)
+    averaged = agent.get_action(averaging_duration=steps * agent.model.opt.timestep)
+    assert [t for t, _ in stub.calls] == times
+    np.testing.assert_array_equal(averaged, np.sum(actions, axis=0) / steps)
+
+
+def test_averaging_over_one_step_or_less_is_the_action_itself(agent):
+    agent.planner_step()
+    dt = agent.model.opt.timestep
+    plain = agent.get_action()
+    for duration in (dt, 0.5 * dt):
+        np.testing.assert_array_equal(agent.get_action(averaging_duration=duration), plain)
+    long = agent.get_action(averaging_duration=1.0)  # 100 plant steps
+    np.testing.assert_allclose(long, agent.planner.policy.actions(np.arange(100) * dt).mean(0),
+                               rtol=1e-12)
+    assert not np.array_equal(long, plain)
+
+
+class _Fake:
+    """Stands in for the ``time`` module in the agent: a clock that never moves."""
+
+    now = 1000.0
+
+    @staticmethod
+    def perf_counter():
+        return _Fake.now
+
+
+def test_background_thread_rate_and_error(agent, monkeypatch):
+    # The rate read on the planning thread after an iteration, the thread's name and kind, and
+    # the error that ends it; on a frozen clock, so no wall-clock window is involved.
+    from recede.server import agent as agent_module
+
+    monkeypatch.setattr(agent_module, "time", _Fake)
+    seen, started = [], threading.Event()
+
+    class Probe(_IterationCounter):
+        def on_iteration(self, agent, stats):
+            # The first iteration may end before start_planning has returned: wait for it.
+            assert started.wait(_BACKGROUND_DEADLINE_S), "start_planning did not return"
+            thread = threading.current_thread()
+            seen.append((agent.iterations_per_second, thread.name, thread.daemon,
+                         agent._background.error))
+            super().on_iteration(agent, stats)
+
+    probe = Probe(2)
+    agent.add_listener(probe)
+    agent.start_planning()
+    started.set()
+    try:
+        assert probe.reached.wait(_BACKGROUND_DEADLINE_S)
+    finally:
+        agent.stop_planning()
+    assert seen[1] == (1.0, "recede-planner", True, None)
+
+
+@pytest.mark.parametrize("count", [1000, 1501])
+def test_background_failure_is_logged_and_ends_planning(agent, monkeypatch, caplog, count):
+    # Iterations in one frozen instant (any number of them all count: nothing within the last
+    # second is dropped), then one that raises: the thread ends, says why in the log, keeps the
+    # error, and the agent no longer reports that it plans.
+    from recede.server import agent as agent_module
+
+    monkeypatch.setattr(agent_module, "time", _Fake)
+    calls, failure = [0], RuntimeError("planner failed")
+
+    def planner_step():
+        calls[0] += 1
+        if calls[0] > count:
+            raise failure
+
+    monkeypatch.setattr(agent, "planner_step", planner_step)
+    agent.start_planning()
+    background = agent._background
+    background._thread.join(_BACKGROUND_DEADLINE_S)
+    try:
+        assert not background._thread.is_alive()
+        assert background.error is failure and background.rate() == float(count)
+        assert not agent.planning
+        assert "background planning stopped: an iteration failed" in caplog.text
+        assert "planner failed" in caplog.text
+        # Planning can be started again.
+        monkeypatch.setattr(agent, "planner_step", lambda: None)
+        agent.start_planning()
+        assert agent.planning and agent._background is not background
+    finally:
+        agent.stop_planning()
+    assert not agent.planning
