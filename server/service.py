@@ -186,7 +186,15 @@ class AgentService(agent_pb2_grpc.AgentServicer):
             agent.close()
             raise
         with self._lock:
-            self._stream_keys[agent_id] = key
+            closed = agent_id not in self._agents
+            if not closed:
+                self._stream_keys[agent_id] = key
+        if closed:
+            # Closed by another request while being announced: its CloseAgent may have run
+            # on_change(id, None) before this on_change finished, so withdraw it again.
+            self._on_change(agent_id, None)
+            raise FailedPreconditionError(
+                f"agent '{agent_id}' was closed while it was being created")
         return wire.describe_agent(agent_id, agent, key)
 
     @_rpc

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Callable
 
 import grpc
 import numpy as np
@@ -808,3 +809,433 @@ def test_planner_step_iteration_counts(stub, server, cartpole):
             engine.planner_step(bad)
     stats = stub.GetPlannerStats(pb.GetPlannerStatsRequest(agent_id=agent), timeout=TIMEOUT).stats
     assert stats.iterations == 4
+
+
+# -- the servicer's own defaults, replies and arguments, over a loopback channel -----------------
+#
+# These host an AgentService directly (create_server passes its own callback and server info), so
+# the servicer's defaults are what answers.
+
+# Agents the servicer holds by default (AgentService's max_agents).
+DEFAULT_MAX_AGENTS = 16
+# Worker threads of a hosted servicer: enough for a callback that calls back into the server.
+HOSTED_WORKERS = 4
+
+
+class Hosted:
+    """An AgentService served on loopback.
+
+    Attributes:
+        service: the servicer (its ``_agents`` reach the engine agents behind the RPCs).
+        stub: a stub on a loopback channel to it.
+    """
+
+    def __init__(self, service, stub: agent_pb2_grpc.AgentStub):
+        self.service, self.stub = service, stub
+
+
+@pytest.fixture
+def host():
+    """Serves AgentServices on loopback: ``host(service)`` returns a :class:`Hosted`."""
+    from concurrent import futures
+
+    started = []
+
+    def start(service) -> Hosted:
+        srv = grpc.server(futures.ThreadPoolExecutor(max_workers=HOSTED_WORKERS))
+        agent_pb2_grpc.add_AgentServicer_to_server(service, srv)
+        port = srv.add_insecure_port("127.0.0.1:0")
+        srv.start()
+        channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+        started.append((srv, channel, service))
+        grpc.channel_ready_future(channel).result(timeout=TIMEOUT)
+        return Hosted(service, agent_pb2_grpc.AgentStub(channel))
+
+    yield start
+    for srv, channel, _ in started:
+        channel.close()
+        srv.stop(grace=None)
+    for _, _, service in started:
+        service.close()
+
+
+class Recorder:
+    """An ``on_change`` callback that records its calls and names a stream key per agent.
+
+    Attributes:
+        calls: ``(agent_id, agent)`` per call, in order.
+        during_create: run with the agent id inside the creation call, before it returns.
+        fail: raise after ``during_create`` when an agent is created.
+    """
+
+    def __init__(self):
+        self.calls: list[tuple[str, object]] = []
+        self.during_create: Callable[[str], None] | None = None
+        self.fail = False
+
+    @staticmethod
+    def key(agent_id: str) -> str:
+        """The stream key this callback gives an agent."""
+        return f"recede/test/{agent_id}"
+
+    def __call__(self, agent_id: str, agent) -> str:
+        self.calls.append((agent_id, agent))
+        if agent is not None and self.during_create is not None:
+            self.during_create(agent_id)
+        if agent is not None and self.fail:
+            raise RuntimeError(f"on_change: injected failure for {agent_id}")
+        return self.key(agent_id)
+
+
+def _create(stub, task_id: str = "particle", **fields) -> pb.CreateAgentResponse:
+    return stub.CreateAgent(pb.CreateAgentRequest(task_id=task_id, **fields), timeout=TIMEOUT)
+
+
+def _listed(stub) -> dict[str, pb.AgentInfo]:
+    return {a.agent_id: a for a in stub.ListAgents(pb.ListAgentsRequest(), timeout=TIMEOUT).agents}
+
+
+def test_server_info_reports_the_installed_version(host):
+    from importlib.metadata import version
+
+    from recede.server.service import AgentService
+
+    hosted = host(AgentService())
+    info = hosted.stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT)
+    assert info.version == version("recede")
+    assert (info.server_id, info.streaming) == ("", False)
+
+
+def test_server_info_given_is_what_the_server_answers(host):
+    from recede.server.service import AgentService
+
+    given = pb.GetServerInfoResponse(version="9.9.9-test", server_id="box", streaming=True)
+    hosted = host(AgentService(server_info=given))
+    assert hosted.stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT) == given
+
+
+def test_version_is_unknown_when_the_package_is_not_installed(monkeypatch):
+    import importlib.metadata
+
+    from recede.server import service
+
+    def not_installed(name):
+        raise importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(importlib.metadata, "version", not_installed)
+    assert service._version() == "unknown"
+
+
+def test_model_xml_errors_are_exact(stub):
+    code, details = _code(stub.CreateAgent, pb.CreateAgentRequest(
+        task_id="cartpole", model=pb.Model(xml="<mujoco><worldbody></mujoco>")))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+    assert details.startswith("model.xml: malformed XML: mismatched tag"), details
+    xml = '<mujoco><include file="/etc/passwd"/></mujoco>'
+    code, details = _code(stub.CreateAgent, pb.CreateAgentRequest(
+        task_id="cartpole", model=pb.Model(xml=xml)))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+    assert details == ('model.xml: <include file="/etc/passwd"> would read the server\'s files; '
+                       "send a self-contained model (inline includes, or send mjb)")
+
+
+def test_default_servicer_ids_limit_and_no_callback(host):
+    from recede.server.service import AgentService
+
+    hosted = host(AgentService(nthread=1))
+    assert hosted.service.max_agents == DEFAULT_MAX_AGENTS
+    ids = [_create(hosted.stub).agent_id for _ in range(DEFAULT_MAX_AGENTS)]
+    assert ids == [f"particle-{n}" for n in range(1, DEFAULT_MAX_AGENTS + 1)]
+    # Without a callback nothing streams: every stream key is empty.
+    assert {i: a.stream_key for i, a in _listed(hosted.stub).items()} == {i: "" for i in ids}
+    code, details = _code(hosted.stub.CreateAgent, pb.CreateAgentRequest(task_id="particle"))
+    assert code == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert details == (f"the server holds {DEFAULT_MAX_AGENTS} agents, its maximum "
+                       "(--max-agents); close one first")
+    hosted.stub.CloseAgent(pb.CloseAgentRequest(agent_id=ids[0]), timeout=TIMEOUT)
+    assert _create(hosted.stub).agent_id == f"particle-{DEFAULT_MAX_AGENTS + 1}"  # never reused
+
+
+def test_nthread_reaches_every_agent(host):
+    from recede.server.service import AgentService
+
+    hosted = host(AgentService(nthread=1))
+    ids = [_create(hosted.stub, task).agent_id for task in ("particle", "cartpole")]
+    for agent_id in ids:
+        assert hosted.service._agents[agent_id].planner.problem.engine._fixed_threads == 1
+
+
+def test_seed_and_settings_reach_the_agent(stub):
+    def plan(seed: int) -> np.ndarray:
+        created = _create(stub, "cartpole", seed=seed, settings={
+            "sampling_trajectories": pb.Values(values=[5])})
+        agent = created.agent_id
+        try:
+            settings = stub.GetPlannerSettings(pb.GetPlannerSettingsRequest(agent_id=agent),
+                                               timeout=TIMEOUT)
+            assert list(settings.settings["sampling_trajectories"].values) == [5]
+            stub.SetState(pb.SetStateRequest(agent_id=agent, state=pb.State(
+                qpos=[0.1, 2.5], qvel=[0.2, 0.0])), timeout=TIMEOUT)  # off the equilibrium
+            _plan(stub, agent, 2)
+            traj = stub.GetBestTrajectory(pb.GetBestTrajectoryRequest(agent_id=agent),
+                                          timeout=TIMEOUT)
+            return array(traj.actions)
+        finally:
+            stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent), timeout=TIMEOUT)
+
+    first = plan(7)
+    np.testing.assert_array_equal(plan(7), first)  # the same seed: the same plan, exactly
+    assert not np.array_equal(plan(8), first)  # another seed: another plan
+
+
+def test_on_change_stream_keys_and_listing(host):
+    from recede.server.service import AgentService
+
+    record = Recorder()
+    hosted = host(AgentService(on_change=record))
+    created = _create(hosted.stub)
+    agent_id = created.agent_id
+    engine = hosted.service._agents[agent_id]
+    assert record.calls == [(agent_id, engine)]
+    assert created.stream_key == Recorder.key(agent_id)
+    hosted.stub.StartPlanning(pb.StartPlanningRequest(agent_id=agent_id), timeout=TIMEOUT)
+    other = _create(hosted.stub, "cartpole", planner="ilqg").agent_id
+    try:
+        listed = _listed(hosted.stub)
+        assert listed[agent_id] == pb.AgentInfo(
+            agent_id=agent_id, task_id="particle", planner="sampling", planning=True,
+            stream_key=Recorder.key(agent_id))
+        assert listed[other] == pb.AgentInfo(
+            agent_id=other, task_id="cartpole", planner="ilqg", planning=False,
+            stream_key=Recorder.key(other))
+    finally:
+        hosted.stub.StopPlanning(pb.StopPlanningRequest(agent_id=agent_id), timeout=TIMEOUT)
+    hosted.stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent_id), timeout=TIMEOUT)
+    assert record.calls[-1] == (agent_id, None)
+    assert agent_id not in hosted.service._stream_keys
+    assert set(_listed(hosted.stub)) == {other}
+    # Closing the server closes the rest, telling the callback.
+    hosted.service.close()
+    assert record.calls[-1] == (other, None)
+    assert _listed(hosted.stub) == {}
+
+
+def test_an_agent_being_created_is_listed_without_a_stream_key(host):
+    from recede.server.service import AgentService
+
+    record = Recorder()
+    hosted = host(AgentService(on_change=record))
+    seen = {}
+    record.during_create = lambda agent_id: seen.update(_listed(hosted.stub))
+    agent_id = _create(hosted.stub).agent_id
+    assert seen[agent_id].stream_key == ""  # its key is only known once the callback returned
+    assert _listed(hosted.stub)[agent_id].stream_key == Recorder.key(agent_id)
+
+
+def test_an_agent_closed_while_being_created_closes_cleanly(host):
+    from recede.server.service import AgentService
+
+    record = Recorder()
+    hosted = host(AgentService(on_change=record))
+    record.during_create = lambda agent_id: hosted.stub.CloseAgent(
+        pb.CloseAgentRequest(agent_id=agent_id), timeout=TIMEOUT)
+    code, details = _code(hosted.stub.CreateAgent, pb.CreateAgentRequest(task_id="particle"))
+    # The close inside succeeded; the creator learns its agent is gone, and what the callback
+    # set up for it (streams, health) is withdrawn again after its setup finished.
+    assert code == grpc.StatusCode.FAILED_PRECONDITION
+    assert details == "agent 'particle-1' was closed while it was being created"
+    agent_id = "particle-1"
+    assert record.calls == [(agent_id, record.calls[0][1]), (agent_id, None), (agent_id, None)]
+    assert agent_id not in _listed(hosted.stub)
+    assert hosted.service._stream_keys == {}
+
+
+def test_a_failing_callback_after_a_close_reports_its_own_error(host):
+    from recede.server.service import AgentService
+
+    record = Recorder()
+    hosted = host(AgentService(on_change=record))
+    record.during_create = lambda agent_id: hosted.stub.CloseAgent(
+        pb.CloseAgentRequest(agent_id=agent_id), timeout=TIMEOUT)
+    record.fail = True
+    code, details = _code(hosted.stub.CreateAgent, pb.CreateAgentRequest(task_id="particle"))
+    assert code == grpc.StatusCode.INTERNAL
+    assert details == "RuntimeError: on_change: injected failure for particle-1"
+    assert _listed(hosted.stub) == {}
+
+
+def test_a_failing_callback_leaves_no_agent(host):
+    from recede.server.service import AgentService
+
+    record = Recorder()
+    record.fail = True
+    hosted = host(AgentService(on_change=record))
+    code, details = _code(hosted.stub.CreateAgent, pb.CreateAgentRequest(task_id="particle"))
+    assert code == grpc.StatusCode.INTERNAL
+    assert details == "RuntimeError: on_change: injected failure for particle-1"
+    assert _listed(hosted.stub) == {} and hosted.service._agents == {}
+
+
+def test_close_unknown_agent_names_it_and_the_available_ones(host):
+    from recede.server.service import AgentService
+
+    hosted = host(AgentService())
+    ids = [_create(hosted.stub).agent_id for _ in range(2)]
+    code, details = _code(hosted.stub.CloseAgent, pb.CloseAgentRequest(agent_id="particle-9"))
+    assert code == grpc.StatusCode.NOT_FOUND
+    assert details == f"agent 'particle-9' not found; available: {', '.join(ids)}"
+
+
+def test_close_that_loses_a_race_is_not_found(host, monkeypatch):
+    # Another CloseAgent of the same agent wins between this one's lookup and its removal.
+    from recede.server.service import AgentService
+
+    record = Recorder()
+    service = AgentService(on_change=record)
+    hosted = host(service)
+    loser, other = (_create(hosted.stub).agent_id for _ in range(2))
+    lookup = service.agent
+
+    def lookup_then_lose(agent_id):
+        agent = lookup(agent_id)
+        with service._lock:
+            service._agents.pop(agent_id)
+        return agent
+
+    monkeypatch.setattr(service, "agent", lookup_then_lose)
+    code, details = _code(hosted.stub.CloseAgent, pb.CloseAgentRequest(agent_id=loser))
+    assert code == grpc.StatusCode.NOT_FOUND
+    assert details == f"agent '{loser}' not found; available: {other}"
+    assert all(agent is not None for _, agent in record.calls)  # the loser told nobody
+
+
+def test_catalogue_details(stub):
+    from recede.server.planners import PLANNERS
+    from recede.server.registry import task_definition
+    from recede.server.settings import documented
+
+    tasks = {t.task_id: t for t in stub.ListTasks(pb.ListTasksRequest(), timeout=TIMEOUT).tasks}
+    cartpole = tasks["cartpole"]
+    assert cartpole.horizon == 1.0
+    assert list(cartpole.cost_terms) == ["Vertical", "Centered", "Velocity", "Control"]
+    for name, task in tasks.items():
+        spec = task_definition(name).load().spec
+        assert task.horizon == spec.agent.horizon > 0, name
+        assert list(task.cost_terms) == list(spec.term_names) and task.cost_terms, name
+    planners = stub.ListPlanners(pb.ListPlannersRequest(), timeout=TIMEOUT).planners
+    assert [(p.name, p.index) for p in planners] == [("sampling", 0), ("gradient", 1), ("ilqg", 2)]
+    sampling = {s.name: s for s in planners[0].settings}
+    assert sampling["sampling_trajectories"].doc == "candidate rollouts per iteration (N)"
+    for p in planners:
+        cls = PLANNERS[p.name]
+        assert [(s.name, s.doc) for s in p.settings] == [
+            (n, doc) for n, _, doc in documented(cls.settings_type, cls.prefix)]
+        assert all(s.doc for s in p.settings), p.name
+
+
+def test_set_state_time_only_when_given(stub, cartpole):
+    agent = cartpole.agent_id
+    stepped = stub.Step(pb.StepRequest(agent_id=agent, steps=3), timeout=TIMEOUT).state
+    assert stepped.time > 0.0
+    kept = stub.SetState(pb.SetStateRequest(agent_id=agent, state=pb.State(qpos=[0.2, 3.0])),
+                         timeout=TIMEOUT).state
+    assert kept.time == stepped.time and list(kept.qpos) == [0.2, 3.0]
+    zeroed = stub.SetState(pb.SetStateRequest(agent_id=agent, state=pb.State(time=0.0)),
+                           timeout=TIMEOUT).state
+    assert zeroed.time == 0.0 and list(zeroed.qpos) == [0.2, 3.0]
+
+
+def test_get_action_time_defaults_to_the_states_time(stub, cartpole):
+    agent = cartpole.agent_id
+    _plan(stub, agent, 2)
+    later = 0.1  # s: inside the plan, far enough from its start for the action to differ
+    stub.SetState(pb.SetStateRequest(agent_id=agent, state=pb.State(time=later)),
+                  timeout=TIMEOUT)
+    np.testing.assert_array_equal(_action(stub, agent), _action(stub, agent, time=later))
+    assert not np.array_equal(_action(stub, agent, time=later), _action(stub, agent, time=0.0))
+
+
+# A fake clock for the deadline loop: each reading is this many seconds after the previous one.
+FAKE_TICK_S = 1.0
+# Deadline in fake seconds: readings at 0 (the start), 1, 2, 3, 4 lie before it, 5 reaches it.
+FAKE_DEADLINE_S = 5.0
+# Iterations planned by then: the first, then one per reading before the deadline (1 .. 4).
+FAKE_DEADLINE_ITERATIONS = 5
+
+
+def test_planner_step_deadline_counts_iterations_by_its_clock(stub, cartpole, monkeypatch):
+    # The deadline loop reads the service module's clock; a fake one that advances a fixed
+    # amount per reading makes the iteration count exact (no wall time involved).
+    import itertools
+    import types
+
+    from recede.server import service
+
+    readings = itertools.count()
+    monkeypatch.setattr(service, "time", types.SimpleNamespace(
+        perf_counter=lambda: FAKE_TICK_S * next(readings)))
+    stats = stub.PlannerStep(pb.PlannerStepRequest(
+        agent_id=cartpole.agent_id, iterations=HUGE_ITERATIONS, deadline_seconds=FAKE_DEADLINE_S),
+        timeout=HANG_GUARD_S).stats
+    # Planning starts no iteration once the deadline has passed ("until" it has passed).
+    assert stats.iterations == FAKE_DEADLINE_ITERATIONS
+
+
+def test_parameter_without_a_value_is_named(stub, cartpole):
+    agent = cartpole.agent_id
+    code, details = _code(stub.SetTaskParameters, pb.SetTaskParametersRequest(
+        agent_id=agent, parameters={"Goal": pb.TaskParameterValue()}))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+    assert details == "parameters['Goal']: missing value (numeric or selection)"
+    code, details = _code(stub.Update, pb.UpdateRequest(
+        agent_id=agent, parameters={"Goal": pb.TaskParameterValue()}))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT
+    assert details == "parameters['Goal']: missing value (numeric or selection)"
+
+
+def test_set_cost_weights_reset_to_defaults(stub, cartpole):
+    agent = cartpole.agent_id
+
+    def weights():
+        got = stub.GetCostValuesAndWeights(pb.GetCostValuesAndWeightsRequest(agent_id=agent),
+                                           timeout=TIMEOUT).values_weights
+        return {n: v.weight for n, v in got.items()}
+
+    defaults = weights()
+    stub.SetCostWeights(pb.SetCostWeightsRequest(agent_id=agent, cost_weights={"Control": 2.0}),
+                        timeout=TIMEOUT)
+    stub.SetCostWeights(pb.SetCostWeightsRequest(agent_id=agent, cost_weights={"Vertical": 3.0}),
+                        timeout=TIMEOUT)
+    assert weights() == {**defaults, "Control": 2.0, "Vertical": 3.0}  # updates accumulate
+    stub.SetCostWeights(pb.SetCostWeightsRequest(agent_id=agent, cost_weights={"Velocity": 4.0},
+                                                 reset_to_defaults=True), timeout=TIMEOUT)
+    assert weights() == {**defaults, "Velocity": 4.0}
+
+
+def test_planner_settings_report_the_horizon_steps(stub, cartpole):
+    settings = stub.GetPlannerSettings(pb.GetPlannerSettingsRequest(agent_id=cartpole.agent_id),
+                                       timeout=TIMEOUT)
+    assert settings.horizon_steps == cartpole.model.horizon_steps > 1
+
+
+# Background iterations to wait for before reading the planning rate.
+RATE_ITERATIONS = 3
+
+
+def test_planner_stats_rate(stub, cartpole):
+    agent = cartpole.agent_id
+
+    def stats() -> pb.PlannerStats:
+        return stub.GetPlannerStats(pb.GetPlannerStatsRequest(agent_id=agent),
+                                    timeout=TIMEOUT).stats
+
+    assert stats().iterations_per_second == 0.0
+    stub.StartPlanning(pb.StartPlanningRequest(agent_id=agent), timeout=TIMEOUT)
+    try:
+        # The rate counts iterations of the last second: read it right after iterations came.
+        (seen,) = wait_until(lambda: (s := stats()).iterations >= RATE_ITERATIONS and (s,),
+                             WAIT_S, f"{RATE_ITERATIONS} background iterations")
+        assert seen.iterations_per_second > 0.0
+    finally:
+        stub.StopPlanning(pb.StopPlanningRequest(agent_id=agent), timeout=TIMEOUT)
+    assert stats().iterations_per_second == 0.0
