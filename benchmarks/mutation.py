@@ -84,7 +84,10 @@ MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
     "agent": ("agent.py", ("test_agent", "test_planners", "test_wire", "test_service")),
     "service": ("service.py", ("test_service", "test_client", "test_wire")),
     "wire": ("wire.py", ("test_wire", "test_service", "test_client")),
-    "stream": ("stream.py", ("test_stream_adapter", "test_stream")),
+    # test_stream reaches the adapter only through server subprocesses, where a mutant is seen
+    # only with --per-mutant all (slow: every Zenoh test per mutant); the adapter's own tests run
+    # it in process.
+    "stream": ("stream.py", ("test_stream_adapter",)),
 }
 
 # Top-level entries of the repository that the staged copy leaves out.
