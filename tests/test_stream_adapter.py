@@ -177,8 +177,9 @@ def test_state_and_action_after_each_state_change(streamed):
     assert len(_pub(session, "state").payloads) == 1 and len(_pub(session, "action").payloads) == 2
 
 
-def test_iteration_streams(streamed):
-    session, agent, _ = streamed
+def test_iteration_streams(streamed, caplog):
+    session, agent, streams = streamed
+    assert streams._thread.name == f"recede-publish-{KEY}" and streams._thread.daemon
     _watch(session, "plan", "traces", "costs", "stats", "action")
     stats = agent.planner_step()
     plan = spb.Plan.FromString(_pub(session, "plan").wait_for(1)[0])
@@ -186,16 +187,54 @@ def test_iteration_streams(streamed):
     assert plan.iteration == stats.iteration == 1 and plan.total_return == traj.total_return
     np.testing.assert_array_equal(wire.array(plan.actions), traj.actions)
     traces = spb.Traces.FromString(_pub(session, "traces").wait_for(1)[0])
-    assert list(traces.names) == ["trace0"]
+    assert list(traces.names) == ["trace0"] and traces.iteration == 1
+    np.testing.assert_array_equal(wire.array(traces.best), traj.traces)
     np.testing.assert_array_equal(wire.array(traces.candidates), agent.planner.candidate_traces())
     costs = spb.Costs.FromString(_pub(session, "costs").wait_for(1)[0])
-    assert list(costs.terms) == ["Position", "Control"]
+    assert list(costs.terms) == ["Position", "Control"] and costs.iteration == 1
+    assert costs.total_return == traj.total_return
+    np.testing.assert_array_equal(wire.array(costs.term_values), traj.term_values)
     np.testing.assert_array_equal(costs.weights, agent.config.weights)
     got = pb.PlannerStats.FromString(_pub(session, "stats").wait_for(1)[0])
     assert got.iterations == 1 and got.best_return == stats.best_return
     action = spb.ActionSample.FromString(_pub(session, "action").wait_for(1)[0])
-    assert action.iteration == 1
+    assert action.iteration == 1 and action.time == agent.state.time
+    assert action.sequence == agent.sequence
     np.testing.assert_array_equal(action.action, agent.get_action())
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+
+
+def test_stats_carry_the_background_rate(streamed):
+    session, agent, _ = streamed
+    _watch(session, "stats")
+    agent.start_planning()
+    try:
+        payloads = _pub(session, "stats").wait_for(3)
+    finally:
+        agent.stop_planning()
+    # The snapshot is taken right after an iteration ended: the rate counts at least that one.
+    assert pb.PlannerStats.FromString(payloads[2]).iterations_per_second >= 1.0
+
+
+def test_a_publishing_bug_is_logged_and_the_thread_survives(streamed, monkeypatch, caplog):
+    session, agent, _ = streamed
+    _watch(session, "plan", "stats")
+    calls = [0]
+    original = wire.plan_payload
+
+    def broken_once(*args):
+        calls[0] += 1
+        if calls[0] == 1:
+            raise RuntimeError("payload bug")
+        return original(*args)
+
+    monkeypatch.setattr(wire, "plan_payload", broken_once)
+    with caplog.at_level(logging.ERROR, logger="recede.server"):
+        agent.planner_step()  # its snapshot fails to publish
+        agent.planner_step()
+        _pub(session, "plan").wait_for(1)  # the next iteration is published
+    assert any(r.getMessage() == f"{KEY}: publishing failed" and r.exc_info
+               for r in caplog.records)
 
 
 def test_iteration_streams_only_when_watched(streamed):
@@ -233,7 +272,8 @@ def test_bad_input_is_reported_and_the_state_kept(streamed, data, message, caplo
     status = spb.Status.FromString(payload)
     assert status.level == spb.Status.ERROR and status.key == f"{KEY}/{INPUT_STATE}"
     assert status.message.startswith(f"{KEY}/{INPUT_STATE}: rejected: ") and message in status.message
-    assert message in caplog.text
+    assert [r.getMessage() for r in caplog.records if r.name == "recede.server"] == [
+        status.message]
 
 
 def test_a_bug_behind_the_input_is_logged_and_survived(streamed, monkeypatch, caplog):
@@ -245,7 +285,8 @@ def test_a_bug_behind_the_input_is_logged_and_survived(streamed, monkeypatch, ca
     monkeypatch.setattr(agent, "set_state", broken)
     with caplog.at_level(logging.ERROR, logger="recede.server"):
         _push(session, pb.State(qpos=[0.0, 0.0]).SerializeToString())
-    assert "set_state bug" in caplog.text and f"{KEY}/{INPUT_STATE} failed" in caplog.text
+    (record,) = [r for r in caplog.records if r.name == "recede.server"]
+    assert record.getMessage() == f"{KEY}/{INPUT_STATE} failed" and "set_state bug" in caplog.text
     assert not _pub(session, "status").payloads  # not the client's fault: no status
 
 
@@ -263,3 +304,36 @@ def test_close_undeclares_everything_and_stops_listening(streamed):
     before = agent.state
     session.subscribers[0].callback(_Sample(pb.State(qpos=[0.2, 0.2]).SerializeToString()))
     assert agent.state is before
+
+
+def test_stream_server_in_process():
+    # The server's Zenoh side on a real session (loopback, explicit endpoint only).
+    from recede.server.stream import StreamServer
+    from recede.server.zenoh_config import free_loopback_port, loopback_config
+
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    with pytest.raises(ValueError, match="server id: 'bad id' cannot be a Zenoh key chunk"):
+        StreamServer(loopback_config(listen=[endpoint]), "bad id")
+    server = StreamServer(loopback_config(listen=[endpoint]), "srv")
+    agents = [Agent(make_task(point_xml()), nthread=0) for _ in range(2)]
+    try:
+        assert server.info.server_id == "srv" and endpoint in server.info.settings.listen
+        assert server.key("a1") == "recede/srv/a1"
+        with pytest.raises(ValueError, match="agent id: 'a/1' cannot be a Zenoh key chunk"):
+            server.attach("a/1", agents[0])
+        assert server.attach("a1", agents[0]) == "recede/srv/a1"
+        assert server.attach("a2", agents[1]) == "recede/srv/a2"
+        first = server.streams("a1")
+        assert isinstance(first, AgentStreams) and first.key == "recede/srv/a1"
+        assert first.agent is agents[0] and server.streams("a2").agent is agents[1]
+        assert server.streams("nope") is None
+        server.detach("a1")
+        assert server.streams("a1") is None and first._closed
+        assert first not in agents[0]._listeners
+        server.detach("a1")  # not streamed any more: no error
+        second = server.streams("a2")
+    finally:
+        server.close()
+        for agent in agents:
+            agent.close()
+    assert second._closed and server.streams("a2") is None
