@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import make_task, point_xml
+from conftest import make_task, point_xml, wait_until
 from recede.server import wire
 from recede.server.agent import Agent
 from recede.server.stream import STREAM_TYPES, AgentStreams
@@ -231,6 +231,8 @@ def test_a_publishing_bug_is_logged_and_the_thread_survives(streamed, monkeypatc
     monkeypatch.setattr(wire, "plan_payload", broken_once)
     with caplog.at_level(logging.ERROR, logger="recede.server"):
         agent.planner_step()  # its snapshot fails to publish
+        # Snapshots are latest-value: the next iteration only after this one was taken.
+        wait_until(lambda: calls[0] >= 1, DEADLINE_S, "the failing publish")
         agent.planner_step()
         _pub(session, "plan").wait_for(1)  # the next iteration is published
     assert any(r.getMessage() == f"{KEY}: publishing failed" and r.exc_info
