@@ -324,6 +324,9 @@ class RolloutEngine:
                 "time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "userdata",
                 "sensordata", "qacc_warmstart")})
         batch, f = self._batches[key]
+        # A fresh start for every copy (warning counters, warmstart, plugin and history state),
+        # then the start state; the forward pass is left to the first step.
+        batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
         f["time"][:] = start.time
         f["qpos"][:] = start.qpos
         f["qvel"][:] = start.qvel
@@ -331,8 +334,6 @@ class RolloutEngine:
         f["mocap_pos"][:] = start.mocap_pos
         f["mocap_quat"][:] = start.mocap_quat
         f["userdata"][:] = start.userdata
-        f["qacc_warmstart"][:] = 0.0  # as a fresh rollout
-        warnings_before = _divergence_warnings(batch)
         B = nbatch
         time = np.empty((B, T))
         qpos, qvel, act = np.empty((B, T, m.nq)), np.empty((B, T, m.nv)), np.empty((B, T, m.na))
@@ -347,9 +348,9 @@ class RolloutEngine:
         expected_end = start.time + T * m.opt.timestep
         failed = ~(np.abs(f["time"] - expected_end) <= 0.5 * m.opt.timestep)
         failed |= ~np.isfinite(qpos).all(axis=(1, 2))
-        # A copy that diverged was reset and stepped on: at a start time near 0 its clock can
-        # still end on time, but MuJoCo counted the warning.
-        failed |= _divergence_warnings(batch) > warnings_before
+        # A copy that diverged was reset and stepped on: from a start near 0 its clock can still
+        # end on time, but MuJoCo counted the warning (counters start at 0: the batch was reset).
+        failed |= _divergence_warnings(batch) > 0
         rollout = Rollout(
             time=time, qpos=qpos, qvel=qvel, act=act, ctrl=ctrl, sensordata=sensors,
             mocap_pos=start.mocap_pos, mocap_quat=start.mocap_quat, userdata=start.userdata,

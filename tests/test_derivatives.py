@@ -497,7 +497,7 @@ def test_each_knot_is_differenced_once_on_the_engine_threads(arm, monkeypatch):
     rollout, _ = RolloutEngine(task.model, nthread=0).rollout(start, np.full((1, T, 3), 0.1))
     traj = rollout.row(0)
     caller = threading.current_thread()
-    for nthread in (1, 3):
+    for nthread in (1, 2, 3):
         calls.clear()
         engine = DerivativeEngine(task, task.model, skip=skip, nthread=nthread)
         assert engine.nthread == nthread

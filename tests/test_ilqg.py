@@ -468,3 +468,15 @@ REGULARIZATION_RULE = [
 @pytest.mark.parametrize("improvement,expected,step,factor", REGULARIZATION_RULE)
 def test_regularization_rule(improvement, expected, step, factor):
     assert regularization_factor(improvement, np.array(expected), step) == factor
+
+
+@pytest.mark.parametrize("factor,mu", [(2.0, 2.0), (0.5, 0.5), (4.0, 4.0), (1.0, 1.0)])
+def test_the_rule_s_factor_is_applied_once_per_iteration(monkeypatch, factor, mu):
+    # From mu = 1 and rate 1, one iteration scales mu by the rule's factor (1: unchanged).
+    from recede.server.planners import ilqg
+
+    monkeypatch.setattr(ilqg, "regularization_factor", lambda *args: factor)
+    agent = Agent(make_task(point_xml()), planner="ilqg", nthread=0)
+    assert (agent.planner.regularization, agent.planner._rate) == (1.0, 1.0)
+    agent.planner_step()
+    assert agent.planner.regularization == mu

@@ -157,7 +157,7 @@ def test_knot_schedule_actions():
     # knot repeats the last action, and everything is clamped into [-1, 1].
     sched = KnotSchedule(1.0, 5, 0.25, 3, Interpolation.LINEAR, np.array([-1.0]), np.array([1.0]))
     np.testing.assert_allclose(sched.node_offsets, [0.0, 0.5, 1.0])
-    values = np.array([[[0.0], [2.0], [-4.0]]])
+    values = np.array([[[0.0], [2.0], [-6.0]]])  # 2 and -2 between nodes: both bounds bind
     np.testing.assert_allclose(sched.actions(values)[0, :, 0], [0.0, 1.0, 1.0, -1.0, -1.0])
 
 
