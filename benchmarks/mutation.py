@@ -589,7 +589,9 @@ def markdown(results: dict) -> list[str]:
          "observable behaviour (`benchmarks/mutation-equivalents.toml`, each with its reason, "
          f"listed below). Target: >= {100 * TARGET:.0f} % per module, counting the "
          "equivalent mutants out. Every survivor's diff is in "
-         "`benchmarks/results/mutation.json`."),
+         "`benchmarks/results/mutation.json`. A decorator's own body (`service._rpc`) runs at "
+         "import, before mutmut activates a mutant, so its mutants survive whatever the tests "
+         "do; the status mapping it applies lives in `service._call`, whose mutants count."),
         "",
         ("| module | mutants | killed | timeout | crashed | survived | equivalent | no tests "
          "| score | without equivalents | target | tests | run on | minutes | mutants/min |"),
