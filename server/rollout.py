@@ -345,12 +345,10 @@ class RolloutEngine:
             f["ctrl"][:] = ctrl[:, k]
             batch.step()
             sensors[:, k] = f["sensordata"]  # computed at (x_k, u_k) inside this step
-        expected_end = start.time + T * m.opt.timestep
-        failed = ~(np.abs(f["time"] - expected_end) <= 0.5 * m.opt.timestep)
-        failed |= ~np.isfinite(qpos).all(axis=(1, 2))
-        # A copy that diverged was reset and stepped on: from a start near 0 its clock can still
-        # end on time, but MuJoCo counted the warning (counters start at 0: the batch was reset).
-        failed |= _divergence_warnings(batch) > 0
+        # A copy that diverged was reset and stepped on, so its clock tells nothing (from a start
+        # near 0 it even ends on time), but MuJoCo counted a warning: the counters start at 0
+        # (the batch was reset above) and count with autoreset off too.
+        failed = (_divergence_warnings(batch) > 0) | ~np.isfinite(qpos).all(axis=(1, 2))
         rollout = Rollout(
             time=time, qpos=qpos, qvel=qvel, act=act, ctrl=ctrl, sensordata=sensors,
             mocap_pos=start.mocap_pos, mocap_quat=start.mocap_quat, userdata=start.userdata,
