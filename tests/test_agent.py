@@ -448,14 +448,17 @@ def test_state_sequence_counts_every_change(agent):
     assert agent.versioned_state == (agent.state, seq + 4)
 
 
+class Broken:
+    """A listener whose every callback raises."""
+
+    def on_state(self, agent, state, sequence):
+        raise RuntimeError("listener bug")
+
+    def on_iteration(self, agent, stats):
+        raise RuntimeError("listener bug")
+
+
 def test_a_failing_listener_breaks_nothing(agent, caplog):
-    class Broken:
-        def on_state(self, agent, state, sequence):
-            raise RuntimeError("listener bug")
-
-        def on_iteration(self, agent, stats):
-            raise RuntimeError("listener bug")
-
     counter = _IterationCounter(10**9)
     agent.add_listener(Broken())
     agent.add_listener(counter)
@@ -636,13 +639,6 @@ def test_a_fresh_agent_has_had_one_state_change():
 
 
 def test_a_failing_listener_is_logged_by_class_and_method(agent, caplog):
-    class Broken:
-        def on_state(self, agent, state, sequence):
-            raise RuntimeError("listener bug")
-
-        def on_iteration(self, agent, stats):
-            raise RuntimeError("listener bug")
-
     agent.add_listener(Broken())
     agent.set_state(qvel=[0.2, 0.0])
     agent.planner_step()
