@@ -41,6 +41,7 @@ from mujoco import rollout as mj_rollout
 
 import bench_server
 import bench_stream
+import mutation
 from recede.server.agent import Agent
 from recede.server.planners import settings_by_prefix
 from recede.server import taskbench
@@ -452,7 +453,7 @@ def main() -> int:
     Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
     output = Path(args.output)
     # The mutation section comes from its own, much longer run: carry it over.
-    begin, end = "<!-- recede mutation: begin -->", "<!-- recede mutation: end -->"
+    begin, end = mutation.BEGIN, mutation.END
     previous = output.read_text() if output.exists() else ""
     text = _markdown(results)
     if begin in previous and end in previous:

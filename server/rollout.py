@@ -322,7 +322,7 @@ class RolloutEngine:
             b = mj_batch.Batch(m, nbatch, nthread=1)
             self._batches[key] = (b, {f: b.bind(f) for f in (
                 "time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "userdata",
-                "sensordata", "qacc_warmstart")})
+                "sensordata")})
         batch, f = self._batches[key]
         # A fresh start for every copy (warning counters, warmstart, plugin and history state),
         # then the start state; the forward pass is left to the first step.

@@ -291,6 +291,20 @@ class _IterationCounter:
 _BACKGROUND_DEADLINE_S = 30.0
 
 
+def _plan_in_background(agent, iterations: int):
+    """Plans in the background until ``iterations`` finished, then stops; returns the planner."""
+    counter = _IterationCounter(iterations)
+    agent.add_listener(counter)
+    agent.start_planning()
+    try:
+        assert counter.reached.wait(_BACKGROUND_DEADLINE_S), f"no {iterations} iterations"
+    finally:
+        background = agent._background
+        agent.stop_planning()
+        agent.remove_listener(counter)
+    return background
+
+
 def test_background_planning(agent):
     counter = _IterationCounter(5)
     agent.add_listener(counter)
@@ -313,14 +327,7 @@ def test_background_rate_counts_the_last_second(agent, monkeypatch):
     # (a wall-clock check would depend on the machine's speed and load).
     from recede.server import agent as agent_module
 
-    counter = _IterationCounter(1)
-    agent.add_listener(counter)
-    agent.start_planning()
-    try:
-        assert counter.reached.wait(_BACKGROUND_DEADLINE_S)
-    finally:
-        background = agent._background
-        agent.stop_planning()
+    background = _plan_in_background(agent, 1)
     now = 1000.0
     background._times = [now - 3.0, now - 1.5, now - 1.0, now - 0.9, now - 0.2, now - 0.01]
     monkeypatch.setattr(agent_module.time, "perf_counter", lambda: now)
@@ -588,13 +595,7 @@ def test_nthread_fixes_the_rollout_threads():
 def test_stop_planning_lifts_the_cpu_reserve(agent):
     engine = agent.planner.problem.engine
     before = engine._ncpu
-    counter = _IterationCounter(1)
-    agent.add_listener(counter)
-    agent.start_planning()
-    try:
-        assert counter.reached.wait(_BACKGROUND_DEADLINE_S)
-    finally:
-        agent.stop_planning()
+    _plan_in_background(agent, 1)
     assert engine._ncpu == before
 
 
