@@ -42,12 +42,12 @@ from mujoco import rollout as mj_rollout
 import bench_server
 import bench_stream
 import mutation
-from recede.server.agent import Agent
-from recede.server.planners import settings_by_prefix
-from recede.server import taskbench
-from recede.server.rollout import available_cpus
-from recede.server.spec import load_mjcf, parse_task_spec
-from recede.server.task import Task
+from recede.server.engine.agent import Agent
+from recede.server.engine.planners import settings_by_prefix
+from recede.server.tools import bench as taskbench
+from recede.server.engine.rollout import available_cpus
+from recede.server.engine.spec import load_mjcf, parse_task_spec
+from recede.server.engine.task import Task
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_RATIO = 1.15

@@ -18,7 +18,7 @@ import numpy as np
 
 from recede.client import Agent as RemoteAgent
 from recede.client import start_server
-from recede.server.agent import Agent
+from recede.server.engine.agent import Agent
 from recede.v1 import agent_pb2 as pb
 
 

@@ -26,7 +26,8 @@ import numpy as np
 from recede.client import Agent as RemoteAgent
 from recede.client import start_server
 from recede.client.stream import Streams, state_message
-from recede.server.zenoh_config import OUTPUT_STREAMS, free_loopback_port
+from recede.protocol.streams import OUTPUT_STREAMS
+from recede.protocol.zenoh_config import free_loopback_port
 
 ROOT = Path(__file__).resolve().parents[1]
 

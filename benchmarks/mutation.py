@@ -16,7 +16,7 @@ every module.
 How it works. For each module, a staged copy of the repository goes to
 ``build/mutation/<module>/`` (ignored by git; ``server/`` itself is never touched), with the
 server package at ``src/recede/server/`` so that mutmut's path-derived module names are the
-import names (``recede.server.norms``). ``recede`` is a namespace package, so with
+import names (``recede.server.engine.norms``). ``recede`` is a namespace package, so with
 ``src/`` first on the path ``recede.server`` is imported from the staged, mutated copy while
 ``recede.v1``, ``recede.client`` and ``recede.tasks`` still come from the editable install;
 ``PYTHONPATH`` carries this to the subprocesses the tests start (``recede serve``, ...).
@@ -70,24 +70,24 @@ MUTMUT_PIN = "mutmut==3.8.1"
 
 # The modules (paths under server/) and, for --tests focused, the test files exercising each.
 MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
-    "norms": ("norms.py", ("test_norms", "test_cost", "test_spec")),
-    "cost": ("cost.py", ("test_cost", "test_derivatives", "test_riccati", "test_gradient")),
-    "spline": ("spline.py", ("test_spline", "test_ilqg", "test_planners")),
-    "rollout": ("rollout.py", ("test_rollout", "test_derivatives", "test_planners")),
-    "derivatives": ("derivatives.py", ("test_derivatives", "test_gradient", "test_ilqg")),
-    "riccati": ("riccati.py", ("test_riccati", "test_ilqg")),
-    "planners.base": ("planners/base.py", ("test_planners", "test_agent", "test_gradient",
+    "norms": ("engine/norms.py", ("test_norms", "test_cost", "test_spec")),
+    "cost": ("engine/cost.py", ("test_cost", "test_derivatives", "test_riccati", "test_gradient")),
+    "spline": ("engine/spline.py", ("test_spline", "test_ilqg", "test_planners")),
+    "rollout": ("engine/rollout.py", ("test_rollout", "test_derivatives", "test_planners")),
+    "derivatives": ("engine/derivatives.py", ("test_derivatives", "test_gradient", "test_ilqg")),
+    "riccati": ("engine/riccati.py", ("test_riccati", "test_ilqg")),
+    "planners.base": ("engine/planners/base.py", ("test_planners", "test_agent", "test_gradient",
                                            "test_ilqg", "test_wire")),
-    "planners.sampling": ("planners/sampling.py", ("test_planners", "test_agent")),
-    "planners.gradient": ("planners/gradient.py", ("test_gradient", "test_planners")),
-    "planners.ilqg": ("planners/ilqg.py", ("test_ilqg", "test_planners")),
-    "agent": ("agent.py", ("test_agent", "test_planners", "test_wire", "test_service")),
-    "service": ("service.py", ("test_service", "test_client", "test_wire")),
-    "wire": ("wire.py", ("test_wire", "test_service", "test_client")),
+    "planners.sampling": ("engine/planners/sampling.py", ("test_planners", "test_agent")),
+    "planners.gradient": ("engine/planners/gradient.py", ("test_gradient", "test_planners")),
+    "planners.ilqg": ("engine/planners/ilqg.py", ("test_ilqg", "test_planners")),
+    "agent": ("engine/agent.py", ("test_agent", "test_planners", "test_wire", "test_service")),
+    "service": ("rpc/service.py", ("test_service", "test_client", "test_wire")),
+    "wire": ("rpc/convert.py", ("test_wire", "test_service", "test_client")),
     # test_stream reaches the adapter only through server subprocesses, where a mutant is seen
     # only with --per-mutant all (slow: every Zenoh test per mutant); the adapter's own tests run
     # it in process.
-    "stream": ("stream.py", ("test_stream_adapter",)),
+    "stream": ("streaming/server.py", ("test_stream_adapter",)),
 }
 
 # Top-level entries of the repository that the staged copy leaves out.
@@ -647,7 +647,7 @@ def markdown(results: dict) -> list[str]:
 
 def write_section(path: Path, lines: list[str]) -> None:
     """Replaces (or appends) the mutation section of a markdown file (the benches' helper)."""
-    from recede.server import taskbench
+    from recede.server.tools import bench as taskbench
 
     taskbench.write_section(path, lines, begin=BEGIN, end=END)
 
@@ -684,7 +684,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                              "stream and service, which the tests reach through server "
                              "subprocesses)")
     parser.add_argument("--mutants", nargs="+", metavar="ID",
-                        help="only (re)test these mutant ids or patterns ('recede.server.stream."
+                        help="only (re)test these mutant ids or patterns ('recede.server.streaming.server."
                              "xǁAgentStreamsǁ_on_input*'); with --keep the other results stay")
     parser.add_argument("--keep", action="store_true",
                         help="reuse the stage of the last run: only mutants of changed "
@@ -726,7 +726,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mutation: warning: tested with {MUTMUT_PIN}, found {mutmut.__version__}",
               file=sys.stderr)
 
-    from recede.server.taskbench import machine
+    from recede.server.tools.bench import machine
 
     equivalents = load_equivalents()
     pytest_args = shlex.split(args.pytest_args)

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import grpc
 import numpy as np
 
-from recede.server.state import State
-from recede.server.wire import array, parameter_message, settings_message, state_message
+from recede.protocol.state import State
+from recede.protocol.messages import array, parameter_message, settings_message, state_message
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
@@ -110,7 +110,7 @@ def start_server(*args: str) -> tuple[subprocess.Popen, str]:
     # The server's log goes to a file, not a pipe nobody reads (a full pipe would block it).
     log = tempfile.TemporaryFile(mode="w+")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "recede.server.cli", "serve", "--port", "0", *args],
+        [sys.executable, "-m", "recede.server.tools.cli", "serve", "--port", "0", *args],
         stdout=subprocess.PIPE, stderr=log, text=True,
     )
     seen = []

@@ -5,7 +5,7 @@ step it publishes its state on ``recede/<server>/<agent>/in/state``, waits for t
 server publishes for that state on ``.../action`` and applies it. The server plans in the
 background all along. gRPC is used once, to create the agent and start planning.
 
-It offers what :func:`recede.server.demo.run_closed_loop` drives (like
+It offers what :func:`recede.server.tools.demo.run_closed_loop` drives (like
 :class:`recede.client.loop.RemotePlant`), so ``recede demo TASK --server ADDRESS --zenoh``
 reports exactly like a local demo.
 """
@@ -13,6 +13,7 @@ reports exactly like a local demo.
 from __future__ import annotations
 
 import time as _time
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -20,7 +21,9 @@ import numpy as np
 from recede.client.agent import Agent as RemoteAgent
 from recede.client.loop import RemotePlant
 from recede.client.stream import Streams, state_message
-from recede.server.task import Task
+
+if TYPE_CHECKING:
+    from recede.server.engine.task import Task
 
 # How long a step waits for the action answering its state before giving up (s).
 ACTION_TIMEOUT = 5.0

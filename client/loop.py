@@ -4,7 +4,7 @@
 plan: at each control step it sends its state (``SetState``; the server's transition may move
 goals, which the plant adopts), plans (``PlannerStep``, or reads the background plan when the
 server plans continuously) and then applies ``GetAction`` at every physics step. It offers what
-:func:`recede.server.demo.run_closed_loop` drives, so a remote run reports exactly like a local
+:func:`recede.server.tools.demo.run_closed_loop` drives, so a remote run reports exactly like a local
 ``recede demo``.
 """
 
@@ -12,15 +12,16 @@ from __future__ import annotations
 
 import time as _time
 from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
 
 from recede.client.agent import Agent as RemoteAgent
-from recede.server.cost import term_values
-from recede.server.parameters import CostConfig
-from recede.server.state import State
-from recede.server.task import Rollout, Task
+from recede.protocol.state import State
+
+if TYPE_CHECKING:
+    from recede.server.engine.task import Task
 
 HOME_KEYFRAME = "home"
 
@@ -47,6 +48,10 @@ class RemotePlant:
         settings = client.get_planner_settings()
         self.settings = SimpleNamespace(timestep=settings["settings"]["agent_timestep"][0])
         self.planner = SimpleNamespace(name=settings["planner"])
+        # The local task's cost terms judge the plant (as a local demo does): the engine is
+        # imported here, by the one helper that evaluates a residual, not by the client.
+        from recede.server.engine.parameters import CostConfig
+
         defaults = CostConfig.defaults(task.spec)
         weights = client.get_cost_weights()
         config = defaults.with_weights(task.spec, weights)
@@ -95,6 +100,9 @@ class RemotePlant:
 
     def cost_term_values(self) -> dict[str, float]:
         """Each term's unweighted norm at the plant's state (computed locally)."""
+        from recede.server.engine.cost import term_values
+        from recede.server.engine.task import Rollout
+
         mujoco.mj_forward(self.model, self.data)
         r = self.task.residuals(Rollout.from_data(self.model, self.data), self.config.params)
         values = term_values(self.task.spec.terms, r[0, 0])

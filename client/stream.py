@@ -25,15 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from recede.server.state import State
-from recede.server.wire import array
-from recede.server.zenoh_config import (
-    INPUT_STATE,
-    OUTPUT_STREAMS,
-    ROOT,
-    client_config,
-    open_session,
-)
+from recede.protocol.state import State
+from recede.protocol.messages import array
+from recede.protocol.streams import INPUT_STATE, OUTPUT_STREAMS, ROOT, encoding_of, stream_of
+from recede.protocol.zenoh_config import client_config, open_session
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import stream_pb2 as spb
 
@@ -181,14 +176,6 @@ def decode(stream: str, payload: bytes):
         m = spb.Status.FromString(payload)
         return Status(spb.Status.Level.Name(m.level), m.message, m.key)
     raise KeyError(f"unknown stream '{stream}'; streams: {', '.join(OUTPUT_STREAMS)}")
-
-
-def stream_of(key: str) -> tuple[str, str, str]:
-    """``(server, agent, stream)`` of a key ``recede/<server>/<agent>/<stream>``."""
-    parts = key.split("/")
-    if len(parts) < 4 or parts[0] != ROOT:
-        raise ValueError(f"'{key}' is not a recede stream key")
-    return parts[1], parts[2], "/".join(parts[3:])
 
 
 @dataclass(frozen=True)
@@ -344,8 +331,6 @@ class Streams(contextlib.AbstractContextManager):
 
         publisher = self._publishers.get(agent)
         if publisher is None:
-            from recede.server.stream import encoding_of
-
             if "*" in self.server or "*" in agent:
                 raise ValueError("publishing a state needs exact server and agent ids, "
                                  f"got server '{self.server}', agent '{agent}'")

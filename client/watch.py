@@ -15,7 +15,7 @@ import time as _time
 from collections import defaultdict
 
 from recede.client.stream import Received, Streams
-from recede.server.zenoh_config import OUTPUT_STREAMS, ROOT
+from recede.protocol.streams import OUTPUT_STREAMS, ROOT
 
 
 def summary(stream: str, message) -> str:

@@ -1,23 +1,58 @@
-"""recede's planning engine: tasks, costs, rollouts, planners and the in-process agent.
+"""recede's server: the planning engine, its two network adapters and the command-line tools.
 
-The engine knows nothing about networking: the gRPC adapter (``service``, ``serve``, ``wire``)
-and the Zenoh adapter (``stream``, ``zenoh_config``) sit on top of :class:`Agent` and nothing
-below imports them. Start with :class:`Agent` (one task,
-planner and plant state) and, to add a task, :class:`Task`.
+Subpackages, with imports pointing one way (tools -> adapters -> engine)::
+
+    recede.server.engine     tasks, costs, rollouts, derivatives, planners and the in-process
+                             Agent; imports neither gRPC, Zenoh nor protobuf
+    recede.server.rpc        the gRPC adapter: the AgentService servicer and the server process
+    recede.server.streaming  the Zenoh adapter: each agent's streams and state input
+    recede.server.tools      the ``recede`` command: demo, bench, task checks, serve
+
+What clients share with the server (message conversions, the stream key scheme, the State
+record, plan evaluation) is :mod:`recede.protocol`.
+
+The public names below are the engine's (``from recede.server import Agent, Task``); they are
+imported on first use, so importing one subpackage does not load the others.
 """
 
-from recede.server.agent import Agent
-from recede.server.errors import (
-    FailedPreconditionError,
-    InvalidArgumentError,
-    NotFoundError,
-    OutOfRangeError,
-    RecedeError,
-)
-from recede.server.registry import load_task, task_definitions
-from recede.server.spec import TaskSpec, TaskSpecError
-from recede.server.state import State
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from recede.server.engine import quat
+    from recede.server.engine.agent import Agent
+    from recede.server.engine.errors import (
+        FailedPreconditionError,
+        InvalidArgumentError,
+        NotFoundError,
+        OutOfRangeError,
+        RecedeError,
+    )
+    from recede.server.engine.registry import load_task, task_definitions
+    from recede.server.engine.spec import TaskSpec, TaskSpecError
+    from recede.server.engine.state import State
+    from recede.server.engine.task import ClosedLoopLog, Rollout, Success, Task
+
+# Public name -> the engine module that defines it.
+_EXPORTS = {
+    "Agent": "agent",
+    "ClosedLoopLog": "task",
+    "FailedPreconditionError": "errors",
+    "InvalidArgumentError": "errors",
+    "NotFoundError": "errors",
+    "OutOfRangeError": "errors",
+    "RecedeError": "errors",
+    "Rollout": "task",
+    "State": "state",
+    "Success": "task",
+    "Task": "task",
+    "TaskSpec": "spec",
+    "TaskSpecError": "spec",
+    "load_task": "registry",
+    "task_definitions": "registry",
+}
 
 __all__ = [
     "Agent",
@@ -34,5 +69,15 @@ __all__ = [
     "TaskSpec",
     "TaskSpecError",
     "load_task",
+    "quat",
     "task_definitions",
 ]
+
+
+def __getattr__(name: str) -> object:
+    """Imports an engine name on first use (PEP 562)."""
+    if name == "quat":
+        return importlib.import_module("recede.server.engine.quat")
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"recede.server.engine.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'recede.server' has no attribute '{name}'")

@@ -8,9 +8,9 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from recede.server.planners import settings_by_prefix
-from recede.server.spec import load_mjcf, parse_task_spec
-from recede.server.task import Task
+from recede.server.engine.planners import settings_by_prefix
+from recede.server.engine.spec import load_mjcf, parse_task_spec
+from recede.server.engine.task import Task
 
 # A point mass with a mocap goal, userdata and sensors: small enough for exact comparisons.
 POINT_XML = """

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from recede.server.cli import main
+from recede.server.tools.cli import main
 
 
 def test_tasks_lists_each_task(capsys):
@@ -57,6 +57,6 @@ def test_demo_settings_and_errors(capsys):
 
 
 def test_console_script_help():
-    out = subprocess.run([sys.executable, "-m", "recede.server.cli", "demo", "--help"],
+    out = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "demo", "--help"],
                          capture_output=True, text=True, check=True).stdout
     assert "--iterations" in out and "--json" in out and "--plot" in out

@@ -22,9 +22,9 @@ import pytest
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from recede.client import Agent, AgentError, start_server
-from recede.server.cli import main
-from recede.server.registry import load_task
-from recede.server.zenoh_config import free_loopback_port
+from recede.server.tools.cli import main
+from recede.server.engine.registry import load_task
+from recede.protocol.zenoh_config import free_loopback_port
 from recede.v1 import agent_pb2, agent_pb2_grpc
 
 # Deadline of a call that must be answered (s): generous, for a loaded 2-core machine.
@@ -39,7 +39,7 @@ TOO_SHORT_S = 0.3
 # never run ahead, apart from the moment between the plant's pacing start and the loop's clock
 # start. A real-time factor above 1 + this means the pacing is off.
 REALTIME_SLACK = 0.1
-CLI = [sys.executable, "-m", "recede.server.cli"]
+CLI = [sys.executable, "-m", "recede.server.tools.cli"]
 
 
 @pytest.fixture

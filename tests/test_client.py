@@ -10,7 +10,7 @@ import pytest
 from conftest import wait_until
 
 from recede.client import Agent, AgentError
-from recede.server.serve import create_server
+from recede.server.tools.serve import create_server
 
 WAIT_S = 60.0  # deadline of a wait on a condition: a hang guard, not a speed requirement
 # Residuals and states cross the wire as float64: they match a local computation up to round-off.
@@ -120,7 +120,7 @@ def test_remote_closed_loop_demo(address, tmp_path, capsys, background):
     # goal within 3 s either way (per-step planning, or the server planning in the background).
     import json
 
-    from recede.server.cli import main
+    from recede.server.tools.cli import main
 
     out = tmp_path / "remote.json"
     argv = ["demo", "particle", "--server", address, "--duration", "3", "--json", str(out)]
@@ -132,7 +132,7 @@ def test_remote_closed_loop_demo(address, tmp_path, capsys, background):
 
 def _home(task: str):
     """The task's ``home`` keyframe, read from its MJCF here (the oracle for Reset)."""
-    from recede.server.registry import task_definition
+    from recede.server.engine.registry import task_definition
 
     model = task_definition(task).load().model
     return model.key("home")

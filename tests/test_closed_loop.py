@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from recede.server.agent import Agent
-from recede.server.demo import run_closed_loop
+from recede.server.engine.agent import Agent
+from recede.server.tools.demo import run_closed_loop
 
 pytestmark = pytest.mark.slow
 

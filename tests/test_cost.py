@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import fd_gradient
-from recede.server.cost import (
+from recede.server.engine.cost import (
     RISK_NEUTRAL_TOLERANCE,
     evaluate,
     risk,
@@ -18,8 +18,8 @@ from recede.server.cost import (
     term_values,
     total_return,
 )
-from recede.server.norms import NormType
-from recede.server.spec import CostTerm
+from recede.server.engine.norms import NormType
+from recede.server.engine.spec import CostTerm
 
 # Finite differences of l(x, u) with central steps of 1e-5: errors ~1e-9 on these scales.
 _FD_STEP = 1e-5

@@ -10,19 +10,19 @@ import numpy as np
 import pytest
 
 from conftest import make_task
-from recede.server import derivatives as derivatives_module
-from recede.server.cost import evaluate
-from recede.server.derivatives import (
+from recede.server.engine import derivatives as derivatives_module
+from recede.server.engine.cost import evaluate
+from recede.server.engine.derivatives import (
     DerivativeEngine,
     evaluated_knots,
     return_gradient,
 )
-from recede.server.errors import InvalidArgumentError
-from recede.server.parameters import CostConfig
-from recede.server.rollout import RolloutEngine
-from recede.server.state import State
-from recede.server.tangent import DofPerturbation
-from recede.server.task import Rollout, Task
+from recede.server.engine.errors import InvalidArgumentError
+from recede.server.engine.parameters import CostConfig
+from recede.server.engine.rollout import RolloutEngine
+from recede.server.engine.state import State
+from recede.server.engine.tangent import DofPerturbation
+from recede.server.engine.task import Rollout, Task
 
 # An arm on a ball joint, a hinge and a slide (quaternions in qpos), with a site the residual
 # reads through a sensor, and a mocap goal. Euler, no contacts: smooth dynamics to difference.

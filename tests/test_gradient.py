@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from conftest import make_task, point_xml
-from recede.server.agent import Agent
-from recede.server.cost import evaluate
-from recede.server.derivatives import return_gradient
+from recede.server.engine.agent import Agent
+from recede.server.engine.cost import evaluate
+from recede.server.engine.derivatives import return_gradient
 
 # Centred differences of J in the node values (step 1e-5) against W^T dJ/du from centred
 # mjd_transitionFD: both are accurate to ~1e-8 of the gradient's scale on the point mass.

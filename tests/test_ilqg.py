@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 
 from conftest import make_task, point_xml
-from recede.server.agent import Agent
-from recede.server.demo import run_closed_loop
-from recede.server.cost import evaluate
-from recede.server.planners.base import line_search_steps
-from recede.server.planners.ilqg import FeedbackPolicy, regularization_factor
-from recede.server.riccati import Regularization, backward_pass
-from recede.server.spline import Interpolation
-from recede.server.state import State
-from recede.server.tangent import DofPerturbation
+from recede.server.engine.agent import Agent
+from recede.server.tools.demo import run_closed_loop
+from recede.server.engine.cost import evaluate
+from recede.server.engine.planners.base import line_search_steps
+from recede.server.engine.planners.ilqg import FeedbackPolicy, regularization_factor
+from recede.server.engine.riccati import Regularization, backward_pass
+from recede.server.engine.spline import Interpolation
+from recede.server.engine.state import State
+from recede.server.engine.tangent import DofPerturbation
 from test_derivatives import ARM_XML, ArmTask
 
 
@@ -61,7 +61,7 @@ def test_ilqg_converges_at_a_fixed_state():
 
 
 def test_ilqg_needs_a_differentiable_integrator():
-    from recede.server.errors import InvalidArgumentError
+    from recede.server.engine.errors import InvalidArgumentError
 
     with pytest.raises(InvalidArgumentError, match="agent_integrator"):
         Agent("cartpole", planner="ilqg", settings={"agent_integrator": 1})
@@ -365,7 +365,7 @@ def test_nominal_phase_resimulates_the_policy_with_scaled_feedback():
 def test_regularization_follows_the_surprise(monkeypatch):
     # Every iteration's update of mu, against MJPC's rule applied to what the iteration saw:
     # its improvement, the winning step and the backward pass's expected-change terms.
-    from recede.server.planners import ilqg
+    from recede.server.engine.planners import ilqg
 
     passes = []
 
@@ -473,7 +473,7 @@ def test_regularization_rule(improvement, expected, step, factor):
 @pytest.mark.parametrize("factor,mu", [(2.0, 2.0), (0.5, 0.5), (4.0, 4.0), (1.0, 1.0)])
 def test_the_rule_s_factor_is_applied_once_per_iteration(monkeypatch, factor, mu):
     # From mu = 1 and rate 1, one iteration scales mu by the rule's factor (1: unchanged).
-    from recede.server.planners import ilqg
+    from recede.server.engine.planners import ilqg
 
     monkeypatch.setattr(ilqg, "regularization_factor", lambda *args: factor)
     agent = Agent(make_task(point_xml()), planner="ilqg", nthread=0)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import fd_gradient
-from recede.server.norms import (
+from recede.server.engine.norms import (
     NORM_PARAMETER_COUNT,
     NormType,
     norm_derivatives,

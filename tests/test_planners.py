@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from conftest import PointTask, make_task, point_xml
-from recede.server.agent import Agent
-from recede.server.cost import evaluate
-from recede.server.planners import PLANNERS, SamplingPlanner, planner_class
-from recede.server.planners.base import line_search_steps, trace_columns
-from recede.server.spec import TraceSensor
-from recede.server.errors import NotFoundError
+from recede.server.engine.agent import Agent
+from recede.server.engine.cost import evaluate
+from recede.server.engine.planners import PLANNERS, SamplingPlanner, planner_class
+from recede.server.engine.planners.base import line_search_steps, trace_columns
+from recede.server.engine.spec import TraceSensor
+from recede.server.engine.errors import NotFoundError
 
 NAMES = sorted(PLANNERS)
 

@@ -7,8 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from recede.server.cost import CostDerivatives
-from recede.server.riccati import _BOXQP_MIN_GRADIENT, Regularization, backward_pass, box_qp
+from recede.server.engine.cost import CostDerivatives
+from recede.server.engine.riccati import _BOXQP_MIN_GRADIENT, Regularization, backward_pass, box_qp
 
 # The problem (derived by hand): x_{t+1} = x_t + u_t over 3 knots, x_0 = 1, nominal actions 0
 # (so the nominal states are 1, 1, 1), cost 1/2 x_t^2 + 1/2 u_t^2 at knots 0 and 1 and

@@ -11,9 +11,9 @@ import mujoco
 import numpy as np
 import pytest
 from conftest import make_task, point_xml
-from recede.server import rollout as rollout_module
-from recede.server.rollout import Execution, RolloutEngine, available_cpus
-from recede.server.state import State
+from recede.server.engine import rollout as rollout_module
+from recede.server.engine.rollout import Execution, RolloutEngine, available_cpus
+from recede.server.engine.state import State
 
 # A pendulum with an activation-dynamics actuator (act), framepos/velocimeter sensors, a mocap
 # body read by a sensor, and userdata: every kind of state the engine must carry.

@@ -13,8 +13,8 @@ from conftest import wait_until
 from test_user_tasks import SLIDER_XML
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from recede.server.serve import SERVICE_NAME, create_server
-from recede.server.wire import array
+from recede.server.tools.serve import SERVICE_NAME, create_server
+from recede.protocol.messages import array
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
@@ -164,7 +164,7 @@ def test_create_errors(stub):
 
 
 def test_client_model_lacking_what_the_residual_needs_is_rejected(stub):
-    from recede.server.registry import task_definition
+    from recede.server.engine.registry import task_definition
 
     xml = open(task_definition("particle").xml_path.parent / "model.xml").read()
     xml = xml.replace('mocap="true"', "")  # the residual needs the mocap goal
@@ -218,7 +218,7 @@ def test_health_per_agent(server, stub, cartpole):
 
 
 def test_recede_serve_announces_and_stops_on_sigterm():
-    proc = subprocess.Popen([sys.executable, "-m", "recede.server.cli", "serve", "--port", "0",
+    proc = subprocess.Popen([sys.executable, "-m", "recede.server.tools.cli", "serve", "--port", "0",
                              "--zenoh-port", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -330,7 +330,7 @@ def test_concurrent_clients_see_no_torn_state(stub):
 def test_create_agent_from_a_compiled_model(stub):
     import mujoco
 
-    from recede.server.registry import task_definition
+    from recede.server.engine.registry import task_definition
 
     model = mujoco.MjModel.from_xml_path(str(task_definition("cartpole").xml_path))
     model.actuator_gear[0, 0] = 12.0  # the client's own variant
@@ -407,7 +407,7 @@ BROKEN_TASKS = '''
 
 import numpy as np
 
-from recede.server.task import Task
+from recede.server.engine.task import Task
 
 
 class Unfinished(Task):
@@ -456,7 +456,7 @@ class StatusEnv:
 
 @pytest.fixture(scope="module")
 def status_env(tmp_path_factory):
-    from recede.server import registry
+    from recede.server.engine import registry
 
     folder = tmp_path_factory.mktemp("status_tasks")
     (folder / "status_slider.xml").write_text(BROKEN_SLIDER_XML)
@@ -526,7 +526,7 @@ def _model_that_does_not_load(env, monkeypatch):
 def _settings_error(env, monkeypatch):
     # No request reaches an unwrapped SettingsError (the agent rewraps it), so the agent method
     # behind GetPlannerSettings raises one.
-    from recede.server.settings import SettingsError
+    from recede.server.engine.settings import SettingsError
 
     def broken():
         raise SettingsError("setting 'sampling_trajectories' must be >= 1, got 0")
@@ -639,7 +639,7 @@ def test_every_mapping_of_the_adapter_has_a_row():
     import inspect
     import re
 
-    from recede.server import service
+    from recede.server.rpc import service
 
     source = inspect.getsource(service._call)
     codes = set(re.findall(r"grpc\.StatusCode\.(\w+)", source))
@@ -730,7 +730,7 @@ def _local_step(state: pb.State, ctrl: np.ndarray) -> np.ndarray:
     """``qpos, qvel`` after one cartpole plant step from ``state`` with ``ctrl``, run here."""
     import mujoco
 
-    from recede.server.registry import task_definition
+    from recede.server.engine.registry import task_definition
 
     model = task_definition("cartpole").load().model
     data = mujoco.MjData(model)
@@ -801,7 +801,7 @@ def test_planner_step_iteration_counts(stub, server, cartpole):
             pb.PlannerStepRequest(agent_id=agent, iterations=unrepresentable)
     # The engine behind the RPC rejects what the wire cannot carry (its own callers can pass
     # it), naming the field, and runs nothing.
-    from recede.server.errors import InvalidArgumentError
+    from recede.server.engine.errors import InvalidArgumentError
 
     engine = server.service.agent(agent)
     for bad in (0, -1, 1.5, float("nan"), True):
@@ -898,7 +898,7 @@ def _listed(stub) -> dict[str, pb.AgentInfo]:
 def test_server_info_reports_the_installed_version(host):
     from importlib.metadata import version
 
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     hosted = host(AgentService())
     info = hosted.stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT)
@@ -907,7 +907,7 @@ def test_server_info_reports_the_installed_version(host):
 
 
 def test_server_info_given_is_what_the_server_answers(host):
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     given = pb.GetServerInfoResponse(version="9.9.9-test", server_id="box", streaming=True)
     hosted = host(AgentService(server_info=given))
@@ -917,7 +917,7 @@ def test_server_info_given_is_what_the_server_answers(host):
 def test_version_is_unknown_when_the_package_is_not_installed(monkeypatch):
     import importlib.metadata
 
-    from recede.server import service
+    from recede.server.rpc import service
 
     def not_installed(name):
         raise importlib.metadata.PackageNotFoundError(name)
@@ -940,7 +940,7 @@ def test_model_xml_errors_are_exact(stub):
 
 
 def test_default_servicer_ids_limit_and_no_callback(host):
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     hosted = host(AgentService(nthread=1))
     assert hosted.service.max_agents == DEFAULT_MAX_AGENTS
@@ -957,7 +957,7 @@ def test_default_servicer_ids_limit_and_no_callback(host):
 
 
 def test_nthread_reaches_every_agent(host):
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     hosted = host(AgentService(nthread=1))
     ids = [_create(hosted.stub, task).agent_id for task in ("particle", "cartpole")]
@@ -989,7 +989,7 @@ def test_seed_and_settings_reach_the_agent(stub):
 
 
 def test_on_change_stream_keys_and_listing(host):
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     record = Recorder()
     hosted = host(AgentService(on_change=record))
@@ -1021,7 +1021,7 @@ def test_on_change_stream_keys_and_listing(host):
 
 
 def test_an_agent_being_created_is_listed_without_a_stream_key(host):
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     record = Recorder()
     hosted = host(AgentService(on_change=record))
@@ -1033,7 +1033,7 @@ def test_an_agent_being_created_is_listed_without_a_stream_key(host):
 
 
 def test_an_agent_closed_while_being_created_closes_cleanly(host):
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     record = Recorder()
     hosted = host(AgentService(on_change=record))
@@ -1051,7 +1051,7 @@ def test_an_agent_closed_while_being_created_closes_cleanly(host):
 
 
 def test_a_failing_callback_after_a_close_reports_its_own_error(host):
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     record = Recorder()
     hosted = host(AgentService(on_change=record))
@@ -1065,7 +1065,7 @@ def test_a_failing_callback_after_a_close_reports_its_own_error(host):
 
 
 def test_a_failing_callback_leaves_no_agent(host):
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     record = Recorder()
     record.fail = True
@@ -1077,7 +1077,7 @@ def test_a_failing_callback_leaves_no_agent(host):
 
 
 def test_close_unknown_agent_names_it_and_the_available_ones(host):
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     hosted = host(AgentService())
     ids = [_create(hosted.stub).agent_id for _ in range(2)]
@@ -1088,7 +1088,7 @@ def test_close_unknown_agent_names_it_and_the_available_ones(host):
 
 def test_close_that_loses_a_race_is_not_found(host, monkeypatch):
     # Another CloseAgent of the same agent wins between this one's lookup and its removal.
-    from recede.server.service import AgentService
+    from recede.server.rpc.service import AgentService
 
     record = Recorder()
     service = AgentService(on_change=record)
@@ -1110,9 +1110,9 @@ def test_close_that_loses_a_race_is_not_found(host, monkeypatch):
 
 
 def test_catalogue_details(stub):
-    from recede.server.planners import PLANNERS
-    from recede.server.registry import task_definition
-    from recede.server.settings import documented
+    from recede.server.engine.planners import PLANNERS
+    from recede.server.engine.registry import task_definition
+    from recede.server.engine.settings import documented
 
     tasks = {t.task_id: t for t in stub.ListTasks(pb.ListTasksRequest(), timeout=TIMEOUT).tasks}
     cartpole = tasks["cartpole"]
@@ -1169,7 +1169,7 @@ def test_planner_step_deadline_counts_iterations_by_its_clock(stub, cartpole, mo
     import itertools
     import types
 
-    from recede.server import service
+    from recede.server.rpc import service
 
     readings = itertools.count()
     monkeypatch.setattr(service, "time", types.SimpleNamespace(

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from conftest import POINT_XML, PointTask, make_task, point_xml
-from recede.server.errors import NotFoundError
-from recede.server.norms import NormType
-from recede.server.registry import load_task
-from recede.server.spec import NumericParameter, SelectionParameter, TaskSpecError
-from recede.server.task import Rollout
+from recede.server.engine.errors import NotFoundError
+from recede.server.engine.norms import NormType
+from recede.server.engine.registry import load_task
+from recede.server.engine.spec import NumericParameter, SelectionParameter, TaskSpecError
+from recede.server.engine.task import Rollout
 
 
 def test_point_task_spec(point_task):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from recede.server.spline import (
+from recede.server.engine.spline import (
     Interpolation,
     KnotSchedule,
     SplinePolicy,

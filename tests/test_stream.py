@@ -21,9 +21,10 @@ import zenoh
 
 from recede.client import Agent, start_server
 from recede.client.stream import Streams, decode
-from recede.server import wire
-from recede.server.serve import create_server
-from recede.server.zenoh_config import (
+from recede.protocol import messages
+from recede.server.streaming import payloads
+from recede.server.tools.serve import create_server
+from recede.protocol.zenoh_config import (
     free_loopback_port,
     load_config,
     loopback_config,
@@ -188,13 +189,13 @@ def test_unwatched_streams_are_not_built(monkeypatch):
     built = {"plan": 0, "traces": 0, "costs": 0}
     for name, fn in (("plan", "plan_payload"), ("traces", "traces_payload"),
                      ("costs", "costs_payload")):
-        original = getattr(wire, fn)
+        original = getattr(payloads, fn)
 
         def counting(*args, _name=name, _original=original, **kwargs):
             built[_name] += 1
             return _original(*args, **kwargs)
 
-        monkeypatch.setattr(wire, fn, counting)
+        monkeypatch.setattr(payloads, fn, counting)
     port = free_loopback_port()
     server = create_server(zenoh_config=loopback_config(listen=[f"tcp/127.0.0.1:{port}"]),
                            server_id="gate")
@@ -225,7 +226,7 @@ def test_recede_watch_shows_rates_and_latest_values(remote):
         agent.start_planning()
         try:
             out = subprocess.run(
-                [sys.executable, "-m", "recede.server.cli", "watch", "--connect", remote.endpoint,
+                [sys.executable, "-m", "recede.server.tools.cli", "watch", "--connect", remote.endpoint,
                  "--server", "test", "--agent", agent.agent_id, "--duration", "2.5",
                  "--interval", "1"],
                 capture_output=True, text=True, timeout=60)
@@ -245,14 +246,14 @@ def test_recede_watch_shows_rates_and_latest_values(remote):
 
 
 def test_watch_rejects_unknown_streams():
-    out = subprocess.run([sys.executable, "-m", "recede.server.cli", "watch", "--key", "planz"],
+    out = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "watch", "--key", "planz"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "unknown stream(s) planz" in out.stderr
 
 
 def test_demo_over_zenoh_closes_the_loop(remote):
     out = subprocess.run(
-        [sys.executable, "-m", "recede.server.cli", "demo", "particle", "--server",
+        [sys.executable, "-m", "recede.server.tools.cli", "demo", "particle", "--server",
          remote.address, "--zenoh", "--duration", "0.3"],
         capture_output=True, text=True, timeout=120)
     # 1: the loop ran and the criterion failed, certainly: 0.3 s is too short to reach the goal
@@ -267,23 +268,23 @@ def test_health_command():
     port = free_loopback_port()
     proc, address = start_server("--zenoh-port", str(port))
     try:
-        ok = subprocess.run([sys.executable, "-m", "recede.server.cli", "health", address],
+        ok = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "health", address],
                             capture_output=True, text=True, timeout=60)
         assert ok.returncode == 0 and "SERVING" in ok.stdout
-        agent = subprocess.run([sys.executable, "-m", "recede.server.cli", "health", address,
+        agent = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "health", address,
                                 "--service", "recede.v1.Agent/nope-1"],
                                capture_output=True, text=True, timeout=60)
         assert agent.returncode == 2 and "NOT_FOUND" in agent.stderr
     finally:
         proc.terminate()
         proc.wait(timeout=30)
-    gone = subprocess.run([sys.executable, "-m", "recede.server.cli", "health", address,
+    gone = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "health", address,
                            "--timeout", "1"], capture_output=True, text=True, timeout=60)
     assert gone.returncode == 2 and "UNAVAILABLE" in gone.stderr
 
 
 def test_zenoh_options_are_checked(tmp_path):
-    cli = [sys.executable, "-m", "recede.server.cli", "serve", "--port", "0"]
+    cli = [sys.executable, "-m", "recede.server.tools.cli", "serve", "--port", "0"]
     missing = subprocess.run(cli + ["--zenoh-config", str(tmp_path / "nope.json5")],
                              capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "no such file" in missing.stderr
@@ -338,7 +339,7 @@ def test_decode_rejects_unknown_streams():
 
 _ROUTER = textwrap.dedent("""
     import sys, zenoh
-    from recede.server.zenoh_config import load_config, open_session
+    from recede.protocol.zenoh_config import load_config, open_session
     with open_session(load_config(sys.argv[1])):
         print("router up", flush=True)
         sys.stdin.read()  # until the test closes our stdin
@@ -416,14 +417,14 @@ def test_image_entrypoint_and_healthcheck_outside_a_container(tmp_path):
     args = [{"0.0.0.0": "127.0.0.1", "50051": str(grpc_port),
              "/etc/recede/zenoh/standalone.json5": str(config)}.get(a, a) for a in cmd]
     assert "/etc/recede/zenoh/standalone.json5" in cmd and "0.0.0.0" in cmd
-    proc = subprocess.Popen([sys.executable, "-m", "recede.server.cli", *args],
+    proc = subprocess.Popen([sys.executable, "-m", "recede.server.tools.cli", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().startswith(
             f"recede zenoh: peer, listening on tcp/127.0.0.1:{zenoh_port}")
         assert proc.stdout.readline().startswith(f"recede listening on 127.0.0.1:{grpc_port}")
         check = [a.replace("127.0.0.1:50051", f"127.0.0.1:{grpc_port}") for a in health[2:]]
-        out = subprocess.run([sys.executable, "-m", "recede.server.cli", "health", *check],
+        out = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "health", *check],
                              capture_output=True, text=True, timeout=60)
         assert out.returncode == 0, out.stderr
     finally:
@@ -440,28 +441,28 @@ def test_every_shipped_zenoh_config_loads():
 
 
 def test_fast_stream_payloads_decode_as_the_plain_messages():
-    from recede.server.agent import Agent as LocalAgent
+    from recede.server.engine.agent import Agent as LocalAgent
     from recede.v1 import agent_pb2 as pb
     from recede.v1 import stream_pb2 as spb
 
     for a in (np.arange(6.0).reshape(2, 3), np.zeros((0, 4, 1, 3)), np.array([1.5]),
               np.linspace(-1e300, 1e300, 1000).reshape(10, 100)):
-        assert pb.Tensor.FromString(wire.tensor_bytes(a)) == wire.tensor(a)
+        assert pb.Tensor.FromString(messages.tensor_bytes(a)) == messages.tensor(a)
     with LocalAgent("cartpole") as agent:
         agent.planner_step(2)
         traj, stats = agent.best_trajectory(), agent.stats
-        plan = spb.Plan.FromString(wire.plan_payload(traj, 2))
-        assert plan == spb.Plan(iteration=2, steps=len(traj.times), times=wire.tensor(traj.times),
-                                states=wire.tensor(traj.states),
-                                actions=wire.tensor(traj.actions),
+        plan = spb.Plan.FromString(payloads.plan_payload(traj, 2))
+        assert plan == spb.Plan(iteration=2, steps=len(traj.times), times=messages.tensor(traj.times),
+                                states=messages.tensor(traj.states),
+                                actions=messages.tensor(traj.actions),
                                 total_return=traj.total_return)
         cand = agent.planner.candidate_traces()
-        traces = spb.Traces.FromString(wire.traces_payload(["trace0"], traj.traces, cand, 2))
-        np.testing.assert_array_equal(wire.array(traces.candidates), cand)
+        traces = spb.Traces.FromString(payloads.traces_payload(["trace0"], traj.traces, cand, 2))
+        np.testing.assert_array_equal(messages.array(traces.candidates), cand)
         assert cand.shape == (agent.planner.settings.trajectories, len(traj.times), 1, 3)
         # The winner's path is among the candidates'.
         assert any(np.array_equal(c, traj.traces) for c in cand)
-        costs = spb.Costs.FromString(wire.costs_payload(["a", "b", "c", "d"],
+        costs = spb.Costs.FromString(payloads.costs_payload(["a", "b", "c", "d"],
                                                         agent.config.weights, traj, 2))
-        np.testing.assert_array_equal(wire.array(costs.term_values), traj.term_values)
+        np.testing.assert_array_equal(messages.array(costs.term_values), traj.term_values)
         assert stats.iteration == 2

@@ -1,7 +1,7 @@
 """The Zenoh adapter's own logic, in process: what it declares, publishes and accepts.
 
 ``test_stream.py`` runs the adapter for real (a server subprocess, Zenoh on loopback). Here the
-same :class:`~recede.server.stream.AgentStreams` runs against a recording stand-in for the Zenoh
+same :class:`~recede.server.streaming.server.AgentStreams` runs against a recording stand-in for the Zenoh
 session, so every branch (watched or not, good and bad input, closing) is checked exactly and in
 this process, with the real agent behind it.
 """
@@ -16,10 +16,12 @@ import pytest
 import zenoh
 
 from conftest import make_task, point_xml, wait_until
-from recede.server import wire
-from recede.server.agent import Agent
-from recede.server.stream import STREAM_TYPES, AgentStreams
-from recede.server.zenoh_config import INPUT_STATE, OUTPUT_STREAMS
+from recede.protocol import messages
+from recede.server.streaming import payloads
+from recede.server.engine.agent import Agent
+from recede.protocol.streams import STREAM_TYPES
+from recede.server.streaming.server import AgentStreams
+from recede.protocol.streams import INPUT_STATE, OUTPUT_STREAMS
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import stream_pb2 as spb
 
@@ -165,7 +167,7 @@ def test_state_and_action_after_each_state_change(streamed):
     _watch(session, "state", "action")
     state = agent.set_state(qpos=[0.1, 0.2])
     (payload,) = _pub(session, "state").payloads
-    assert payload == wire.state_message(state).SerializeToString()
+    assert payload == messages.state_message(state).SerializeToString()
     (action,) = _pub(session, "action").payloads
     sample = spb.ActionSample.FromString(action)
     assert sample.time == state.time and sample.iteration == 0
@@ -185,15 +187,15 @@ def test_iteration_streams(streamed, caplog):
     plan = spb.Plan.FromString(_pub(session, "plan").wait_for(1)[0])
     traj = agent.best_trajectory()
     assert plan.iteration == stats.iteration == 1 and plan.total_return == traj.total_return
-    np.testing.assert_array_equal(wire.array(plan.actions), traj.actions)
+    np.testing.assert_array_equal(messages.array(plan.actions), traj.actions)
     traces = spb.Traces.FromString(_pub(session, "traces").wait_for(1)[0])
     assert list(traces.names) == ["trace0"] and traces.iteration == 1
-    np.testing.assert_array_equal(wire.array(traces.best), traj.traces)
-    np.testing.assert_array_equal(wire.array(traces.candidates), agent.planner.candidate_traces())
+    np.testing.assert_array_equal(messages.array(traces.best), traj.traces)
+    np.testing.assert_array_equal(messages.array(traces.candidates), agent.planner.candidate_traces())
     costs = spb.Costs.FromString(_pub(session, "costs").wait_for(1)[0])
     assert list(costs.terms) == ["Position", "Control"] and costs.iteration == 1
     assert costs.total_return == traj.total_return
-    np.testing.assert_array_equal(wire.array(costs.term_values), traj.term_values)
+    np.testing.assert_array_equal(messages.array(costs.term_values), traj.term_values)
     np.testing.assert_array_equal(costs.weights, agent.config.weights)
     got = pb.PlannerStats.FromString(_pub(session, "stats").wait_for(1)[0])
     assert got.iterations == 1 and got.best_return == stats.best_return
@@ -220,7 +222,7 @@ def test_a_publishing_bug_is_logged_and_the_thread_survives(streamed, monkeypatc
     session, agent, _ = streamed
     _watch(session, "plan", "stats")
     calls = [0]
-    original = wire.plan_payload
+    original = payloads.plan_payload
 
     def broken_once(*args):
         calls[0] += 1
@@ -228,7 +230,7 @@ def test_a_publishing_bug_is_logged_and_the_thread_survives(streamed, monkeypatc
             raise RuntimeError("payload bug")
         return original(*args)
 
-    monkeypatch.setattr(wire, "plan_payload", broken_once)
+    monkeypatch.setattr(payloads, "plan_payload", broken_once)
     with caplog.at_level(logging.ERROR, logger="recede.server"):
         agent.planner_step()  # its snapshot fails to publish
         # Snapshots are latest-value: the next iteration only after this one was taken.
@@ -310,8 +312,8 @@ def test_close_undeclares_everything_and_stops_listening(streamed):
 
 def test_stream_server_in_process():
     # The server's Zenoh side on a real session (loopback, explicit endpoint only).
-    from recede.server.stream import StreamServer
-    from recede.server.zenoh_config import free_loopback_port, loopback_config
+    from recede.server.streaming.server import StreamServer
+    from recede.protocol.zenoh_config import free_loopback_port, loopback_config
 
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     with pytest.raises(ValueError, match="server id: 'bad id' cannot be a Zenoh key chunk"):

@@ -8,7 +8,7 @@ small relative margin from a threshold on its side. Thresholds are read from the
 constants, so the tests follow the code; quantities a criterion derives from the model (a head or
 torso height, a tip-target distance) are set through forward kinematics, so the tests also catch
 a criterion whose assumptions about its model went stale. Term values and costs in every log are
-computed by the task's real residual and cost, as :func:`recede.server.demo.run_closed_loop`
+computed by the task's real residual and cost, as :func:`recede.server.tools.demo.run_closed_loop`
 would record them.
 """
 
@@ -22,10 +22,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from recede.server.cost import term_values
-from recede.server.parameters import CostConfig
-from recede.server.registry import load_task, task_definitions
-from recede.server.task import ClosedLoopLog, Rollout, Task
+from recede.server.engine.cost import term_values
+from recede.server.engine.parameters import CostConfig
+from recede.server.engine.registry import load_task, task_definitions
+from recede.server.engine.task import ClosedLoopLog, Rollout, Task
 from recede.tasks.acrobot import residual as acrobot
 from recede.tasks.cartpole import residual as cartpole
 from recede.tasks.hand import residual as hand

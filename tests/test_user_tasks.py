@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from recede.server import registry
-from recede.server.conformance import check_task
-from recede.server.spec import TaskSpecError
+from recede.server.engine import registry
+from recede.server.tools.conformance import check_task
+from recede.server.engine.spec import TaskSpecError
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples" / "tasks"
@@ -23,7 +23,7 @@ MODULE = '''
 
 import numpy as np
 
-from recede.server.task import Task
+from recede.server.engine.task import Task
 
 
 class Slider(Task):
@@ -120,7 +120,7 @@ def test_bad_paths_and_clashes_are_explained(tmp_path):
     with pytest.raises(TaskSpecError, match="importing it failed: SyntaxError"):
         registry.add_tasks(broken)
     nameless = tmp_path / "nameless.py"
-    nameless.write_text("from recede.server.task import Task\n\nclass A(Task):\n    name = 'a'\n")
+    nameless.write_text("from recede.server.engine.task import Task\n\nclass A(Task):\n    name = 'a'\n")
     with pytest.raises(TaskSpecError, match="needs a class attribute task_file"):
         registry.add_tasks(nameless)
 
@@ -137,7 +137,7 @@ def test_an_installed_plugin_through_its_entry_point(tmp_path):
     (info / "entry_points.txt").write_text(
         "[recede.tasks]\nslider = slider_plugin.slider_task:Slider\n")
     env = {"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"}
-    run = [sys.executable, "-m", "recede.server.cli"]
+    run = [sys.executable, "-m", "recede.server.tools.cli"]
     listed = subprocess.run(run + ["tasks", "-v"], capture_output=True, text=True, env=env,
                             timeout=TIMEOUT)
     assert listed.returncode == 0, listed.stderr
@@ -154,7 +154,7 @@ def test_a_broken_plugin_is_skipped_with_a_warning(tmp_path):
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: broken-plugin\nVersion: 0.1\n")
     (info / "entry_points.txt").write_text("[recede.tasks]\nnope = no_such_module\n")
-    out = subprocess.run([sys.executable, "-m", "recede.server.cli", "tasks"],
+    out = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "tasks"],
                          capture_output=True, text=True, timeout=TIMEOUT,
                          env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"})
     assert out.returncode == 0 and "cartpole" in out.stdout
@@ -172,20 +172,20 @@ def test_serve_and_demo_take_tasks_paths():
     finally:
         proc.terminate()
         proc.wait(timeout=30)
-    demo = subprocess.run([sys.executable, "-m", "recede.server.cli", "demo", "reacher",
+    demo = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "demo", "reacher",
                            "--tasks", str(EXAMPLES / "reacher"), "--duration", "0.5"],
                           capture_output=True, text=True, timeout=TIMEOUT)
     # Seeded and synchronous: 0.5 s reaches no target (the criterion wants 2), so exit 1.
     assert demo.returncode == 1 and "task reacher" in demo.stdout, demo.stderr
     assert "success: NO - reached 0 target(s)" in demo.stdout
-    missing = subprocess.run([sys.executable, "-m", "recede.server.cli", "demo", "reacher",
+    missing = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "demo", "reacher",
                               "--tasks", "/nonexistent/place"], capture_output=True, text=True,
                              timeout=TIMEOUT)
     assert missing.returncode == 2 and "expected a task folder" in missing.stderr
 
 
 def test_tasks_check_command():
-    out = subprocess.run([sys.executable, "-m", "recede.server.cli", "tasks", "--check",
+    out = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "tasks", "--check",
                           "--tasks", str(EXAMPLES), "reacher", "particle"],
                          capture_output=True, text=True, timeout=TIMEOUT)
     assert out.returncode == 0, out.stdout + out.stderr
@@ -195,7 +195,7 @@ def test_tasks_check_command():
 def test_bench_tasks_writes_its_section(tmp_path):
     report = tmp_path / "BENCHMARKS.md"
     report.write_text("# Benchmarks\n\nkept text\n")
-    out = subprocess.run([sys.executable, "-m", "recede.server.cli", "bench", "tasks",
+    out = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "bench", "tasks",
                           "--tasks", "particle", str(EXAMPLES / "reacher"), "--duration", "0.3",
                           "--output", str(report), "--json", str(tmp_path / "tasks.json")],
                          capture_output=True, text=True, timeout=TIMEOUT)
@@ -205,7 +205,7 @@ def test_bench_tasks_writes_its_section(tmp_path):
     text = report.read_text()
     assert "kept text" in text and "| particle | sampling |" in text and "| reacher |" in text
     assert "Machine:" in text
-    again = subprocess.run([sys.executable, "-m", "recede.server.cli", "bench", "tasks",
+    again = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "bench", "tasks",
                             "--tasks", "particle", "--duration", "0.3", "--output", str(report),
                             "--json", str(tmp_path / "tasks.json")],
                            capture_output=True, text=True, timeout=TIMEOUT)
@@ -213,7 +213,7 @@ def test_bench_tasks_writes_its_section(tmp_path):
     text = report.read_text()
     assert text.count("recede bench tasks: begin") == 1  # replaced, not appended
     assert "| reacher |" in text  # a partial run keeps the other tasks' rows
-    unknown = subprocess.run([sys.executable, "-m", "recede.server.cli", "bench", "tasks",
+    unknown = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "bench", "tasks",
                               "--tasks", "nope"], capture_output=True, text=True, timeout=TIMEOUT)
     assert unknown.returncode == 2 and "unknown task(s) nope" in unknown.stderr
 

@@ -8,12 +8,14 @@ import numpy as np
 import pytest
 
 from conftest import make_task, point_xml
-from recede.server import wire
-from recede.server.agent import Agent
-from recede.server.errors import InvalidArgumentError
-from recede.server.planners import IterationStats
-from recede.server.state import State
-from recede.server.task import Task
+from recede.protocol import messages
+from recede.server.rpc import convert
+from recede.server.streaming import payloads
+from recede.server.engine.agent import Agent
+from recede.server.engine.errors import InvalidArgumentError
+from recede.server.engine.planners import IterationStats
+from recede.server.engine.state import State
+from recede.server.engine.task import Task
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import stream_pb2 as spb
 
@@ -31,30 +33,30 @@ SHAPES = [(0,), (1,), (3,), (2, 3), (16,), (17,), (2048,), (3, 0, 2), (2, 5, 1, 
 @pytest.mark.parametrize("shape", SHAPES)
 def test_tensor_round_trip(shape):
     a = np.arange(int(np.prod(shape)), dtype=float).reshape(shape) * 0.5 - 3.0
-    t = wire.tensor(a)
+    t = messages.tensor(a)
     assert list(t.shape) == list(shape)
-    back = wire.array(t)
+    back = messages.array(t)
     assert back.shape == a.shape and back.dtype == np.float64
     np.testing.assert_array_equal(back, a)
     # The fast encoder writes exactly the bytes protobuf writes for the same message.
-    assert wire.tensor_bytes(a) == t.SerializeToString()
-    assert pb.Tensor.FromString(wire.tensor_bytes(a)) == t
+    assert messages.tensor_bytes(a) == t.SerializeToString()
+    assert pb.Tensor.FromString(messages.tensor_bytes(a)) == t
 
 
 def test_tensor_without_shape_is_a_vector():
     t = pb.Tensor(data=[1.0, 2.0, 3.0])
-    np.testing.assert_array_equal(wire.array(t), [1.0, 2.0, 3.0])
-    assert wire.tensor_bytes(np.float64(2.5)) == pb.Tensor(data=[2.5]).SerializeToString()
-    assert wire.tensor(np.array([[1, 2]], dtype=np.int32)).data == [1.0, 2.0]  # float64 always
+    np.testing.assert_array_equal(messages.array(t), [1.0, 2.0, 3.0])
+    assert messages.tensor_bytes(np.float64(2.5)) == pb.Tensor(data=[2.5]).SerializeToString()
+    assert messages.tensor(np.array([[1, 2]], dtype=np.int32)).data == [1.0, 2.0]  # float64 always
     for a in (np.array([[1, 2], [3, 4]]), np.arange(6.0).reshape(2, 3).T, np.array([True])):
-        assert wire.tensor_bytes(a) == wire.tensor(a).SerializeToString()
+        assert messages.tensor_bytes(a) == messages.tensor(a).SerializeToString()
 
 
 @pytest.mark.parametrize("n", [0, 1, 127, 128, 300, 16383, 16384, 2**21, 2**35])
 def test_varint_is_protobufs(n):
     # uint64 field 1 of PlannerStats encodes as tag 0x08 then the varint of n.
     expected = pb.PlannerStats(iterations=n).SerializeToString()
-    assert (b"\x08" + wire._varint(n) == expected) if n else expected == b""
+    assert (b"\x08" + messages._varint(n) == expected) if n else expected == b""
 
 
 def test_state_round_trip():
@@ -62,11 +64,11 @@ def test_state_round_trip():
                   act=np.array([0.5]), mocap_pos=np.array([[0.1, 0.2, 0.3], [1.0, 2.0, 3.0]]),
                   mocap_quat=np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]]),
                   userdata=np.array([7.0, 8.0]))
-    message = wire.state_message(state)
+    message = messages.state_message(state)
     assert message.time == 1.25
     assert list(message.mocap_pos) == [0.1, 0.2, 0.3, 1.0, 2.0, 3.0]
     assert list(message.mocap_quat) == [1.0, 0, 0, 0, 0, 1.0, 0, 0]
-    fields = wire.state_fields(pb.State.FromString(message.SerializeToString()))
+    fields = messages.state_fields(pb.State.FromString(message.SerializeToString()))
     assert set(fields) == {"time", "qpos", "qvel", "act", "mocap_pos", "mocap_quat", "userdata"}
     assert fields["time"] == 1.25
     for name in ("qpos", "qvel", "act", "userdata"):
@@ -75,32 +77,32 @@ def test_state_round_trip():
 
 
 def test_state_fields_omit_what_is_unset():
-    assert wire.state_fields(pb.State()) == {}
+    assert messages.state_fields(pb.State()) == {}
     # time = 0 is set explicitly (proto3 optional): it must come through, not be dropped.
-    assert wire.state_fields(pb.State(time=0.0)) == {"time": 0.0}
-    only = wire.state_fields(pb.State(qvel=[1.0, 2.0]))
+    assert messages.state_fields(pb.State(time=0.0)) == {"time": 0.0}
+    only = messages.state_fields(pb.State(qvel=[1.0, 2.0]))
     assert list(only) == ["qvel"] and only["qvel"].dtype == np.float64
 
 
 def test_settings_both_ways():
-    message = wire.settings_message({"agent_horizon": (1.5,), "sampling_exploration": (0.1, 0.2)})
+    message = messages.settings_message({"agent_horizon": (1.5,), "sampling_exploration": (0.1, 0.2)})
     assert list(message["sampling_exploration"].values) == [0.1, 0.2]
-    assert wire.settings_dict(message) == {"agent_horizon": [1.5],
+    assert convert.settings_dict(message) == {"agent_horizon": [1.5],
                                            "sampling_exploration": [0.1, 0.2]}
     with pytest.raises(InvalidArgumentError,
                        match=r"settings\['agent_horizon'\]: expected at least one value"):
-        wire.settings_dict({"agent_horizon": pb.Values()})
+        convert.settings_dict({"agent_horizon": pb.Values()})
 
 
 def test_parameters_both_ways():
-    assert wire.parameter_value("Goal", wire.parameter_message(0.25)) == 0.25
-    assert wire.parameter_value("Goal", wire.parameter_message(3)) == 3.0
-    assert wire.parameter_message(3).WhichOneof("value") == "numeric"
-    assert wire.parameter_value("Gait", wire.parameter_message("Trot")) == "Trot"
+    assert convert.parameter_value("Goal", messages.parameter_message(0.25)) == 0.25
+    assert convert.parameter_value("Goal", messages.parameter_message(3)) == 3.0
+    assert messages.parameter_message(3).WhichOneof("value") == "numeric"
+    assert convert.parameter_value("Gait", messages.parameter_message("Trot")) == "Trot"
     # A zero is a value, not a missing one.
-    assert wire.parameter_value("Goal", pb.TaskParameterValue(numeric=0.0)) == 0.0
+    assert convert.parameter_value("Goal", pb.TaskParameterValue(numeric=0.0)) == 0.0
     with pytest.raises(InvalidArgumentError, match=r"parameters\['Goal'\]: missing value"):
-        wire.parameter_value("Goal", pb.TaskParameterValue())
+        convert.parameter_value("Goal", pb.TaskParameterValue())
 
 
 def _stats(best=1.5, nominal=2.0):
@@ -110,16 +112,16 @@ def _stats(best=1.5, nominal=2.0):
 
 
 def test_stats_message():
-    assert wire.stats_message(None, 12.0) == pb.PlannerStats(iterations_per_second=12.0)
-    assert wire.stats_message(None).iterations_per_second == 0.0
-    assert wire.stats_message(_stats()).iterations_per_second == 0.0
-    m = wire.stats_message(_stats(), 7.0)
+    assert messages.stats_message(None, 12.0) == pb.PlannerStats(iterations_per_second=12.0)
+    assert messages.stats_message(None).iterations_per_second == 0.0
+    assert messages.stats_message(_stats()).iterations_per_second == 0.0
+    m = messages.stats_message(_stats(), 7.0)
     assert (m.iterations, m.best_return, m.nominal_return, m.improvement, m.failed) == (
         4, 1.5, 2.0, 0.5, 3)
     assert m.iteration_seconds == 0.02 and dict(m.phases) == {"rollout": 0.01}
     assert m.iterations_per_second == 7.0
     # Non-finite returns (every rollout failed) travel as +inf, never NaN.
-    bad = wire.stats_message(_stats(best=math.nan, nominal=-math.inf))
+    bad = messages.stats_message(_stats(best=math.nan, nominal=-math.inf))
     assert bad.best_return == math.inf and bad.nominal_return == math.inf
 
 
@@ -131,43 +133,43 @@ def agent():
 
 
 def test_trajectory_message(agent):
-    assert wire.trajectory_message(None) == pb.GetBestTrajectoryResponse(steps=0)
+    assert convert.trajectory_message(None) == pb.GetBestTrajectoryResponse(steps=0)
     traj = agent.best_trajectory()
-    m = wire.trajectory_message(traj)
+    m = convert.trajectory_message(traj)
     assert m.steps == len(traj.times) and m.total_return == traj.total_return
     for name in ("times", "states", "actions", "costs", "traces"):
-        np.testing.assert_array_equal(wire.array(getattr(m, name)), getattr(traj, name),
+        np.testing.assert_array_equal(messages.array(getattr(m, name)), getattr(traj, name),
                                       err_msg=name)
 
 
 def test_stream_payloads_decode_to_their_values(agent):
     traj = agent.best_trajectory()
-    plan = spb.Plan.FromString(wire.plan_payload(traj, 3))
+    plan = spb.Plan.FromString(payloads.plan_payload(traj, 3))
     assert plan.iteration == 3 and plan.steps == len(traj.times)
     assert plan.total_return == traj.total_return
-    np.testing.assert_array_equal(wire.array(plan.states), traj.states)
-    np.testing.assert_array_equal(wire.array(plan.actions), traj.actions)
-    np.testing.assert_array_equal(wire.array(plan.times), traj.times)
-    action = spb.ActionSample.FromString(wire.action_payload(0.5, np.array([0.1, -0.2]), 9, 3))
+    np.testing.assert_array_equal(messages.array(plan.states), traj.states)
+    np.testing.assert_array_equal(messages.array(plan.actions), traj.actions)
+    np.testing.assert_array_equal(messages.array(plan.times), traj.times)
+    action = spb.ActionSample.FromString(payloads.action_payload(0.5, np.array([0.1, -0.2]), 9, 3))
     assert (action.time, list(action.action), action.sequence, action.iteration) == (
         0.5, [0.1, -0.2], 9, 3)
     candidates = np.random.default_rng(0).normal(size=(4,) + traj.traces.shape)
-    traces = spb.Traces.FromString(wire.traces_payload(["trace0"], traj.traces, candidates, 3))
+    traces = spb.Traces.FromString(payloads.traces_payload(["trace0"], traj.traces, candidates, 3))
     assert list(traces.names) == ["trace0"] and traces.iteration == 3
-    np.testing.assert_array_equal(wire.array(traces.best), traj.traces)
-    np.testing.assert_array_equal(wire.array(traces.candidates), candidates)
+    np.testing.assert_array_equal(messages.array(traces.best), traj.traces)
+    np.testing.assert_array_equal(messages.array(traces.candidates), candidates)
     weights = np.array([2.0, 0.5])
-    costs = spb.Costs.FromString(wire.costs_payload(["Position", "Control"], weights, traj, 3))
+    costs = spb.Costs.FromString(payloads.costs_payload(["Position", "Control"], weights, traj, 3))
     assert list(costs.terms) == ["Position", "Control"] and list(costs.weights) == [2.0, 0.5]
     assert costs.iteration == 3
     assert costs.total == pytest.approx(weights @ traj.term_values[0], rel=1e-15)
     assert costs.total_return == traj.total_return
-    np.testing.assert_array_equal(wire.array(costs.term_values), traj.term_values)
-    np.testing.assert_array_equal(wire.array(costs.stage_costs), traj.costs)
+    np.testing.assert_array_equal(messages.array(costs.term_values), traj.term_values)
+    np.testing.assert_array_equal(messages.array(costs.stage_costs), traj.costs)
 
 
 def test_describe_agent(agent):
-    m = wire.describe_agent("a1", agent, "recede/s/a1")
+    m = convert.describe_agent("a1", agent, "recede/s/a1")
     assert (m.agent_id, m.task_id, m.planner, m.stream_key) == (
         "a1", agent.task.name, "sampling", "recede/s/a1")
     info = m.model
@@ -178,7 +180,7 @@ def test_describe_agent(agent):
     assert info.planning_timestep == agent.settings.timestep
     assert info.horizon_steps == agent.settings.horizon_steps
     assert list(info.actuators) == ["ux", "uy"] and list(info.mocap_bodies) == ["goal"]
-    np.testing.assert_array_equal(wire.array(info.ctrl_range), [[-1, 1], [-2, 2]])
+    np.testing.assert_array_equal(messages.array(info.ctrl_range), [[-1, 1], [-2, 2]])
     terms = {t.name: t for t in m.cost_terms}
     assert list(terms) == ["Position", "Control"]
     assert (terms["Position"].dim, terms["Position"].weight, terms["Position"].weight_upper) == (
@@ -200,13 +202,13 @@ def test_stream_payloads_are_exactly_the_messages(agent):
     # each payload must be the ordinary message's bytes, field for field.
     traj = agent.best_trajectory()
     expected = spb.Plan(iteration=3, steps=len(traj.times), total_return=traj.total_return,
-                        times=wire.tensor(traj.times), states=wire.tensor(traj.states),
-                        actions=wire.tensor(traj.actions))
-    assert _canonical(spb.Plan.FromString(wire.plan_payload(traj, 3))) == _canonical(expected)
+                        times=messages.tensor(traj.times), states=messages.tensor(traj.states),
+                        actions=messages.tensor(traj.actions))
+    assert _canonical(spb.Plan.FromString(payloads.plan_payload(traj, 3))) == _canonical(expected)
     candidates = np.zeros((2,) + traj.traces.shape)
-    expected = spb.Traces(iteration=3, names=["trace0"], best=wire.tensor(traj.traces),
-                          candidates=wire.tensor(candidates))
-    got = spb.Traces.FromString(wire.traces_payload(["trace0"], traj.traces, candidates, 3))
+    expected = spb.Traces(iteration=3, names=["trace0"], best=messages.tensor(traj.traces),
+                          candidates=messages.tensor(candidates))
+    got = spb.Traces.FromString(payloads.traces_payload(["trace0"], traj.traces, candidates, 3))
     assert _canonical(got) == _canonical(expected)
 
 
@@ -239,12 +241,12 @@ class _Reach(Task):
 
 def test_describe_agent_fields_that_differ_from_defaults():
     with Agent(make_task(DESCRIBED_XML, _Reach), nthread=0) as agent:
-        m = wire.describe_agent("a2", agent)
+        m = convert.describe_agent("a2", agent)
         assert m.stream_key == ""
         assert m.model.na == 1 and m.model.nu == 2
         assert list(m.model.actuators) == ["", "push"]
         term = m.cost_terms[0]
         assert (term.norm, term.weight, term.weight_lower, term.weight_upper) == (2, 3.0, 0.5, 10)
         assert list(term.params) == [0.1]
-        state = wire.state_message(agent.state)
+        state = messages.state_message(agent.state)
         assert list(state.act) == [0.0]

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task
 
 # Success radius around the target (m): the tip is then above 3.7 m of a 4 m reach.
 _REACHED_M = 0.3

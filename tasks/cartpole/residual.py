@@ -12,7 +12,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task
 
 # Success thresholds: "upright" and "centred" as a person watching would judge them.
 _UPRIGHT_RAD = 0.2

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from recede.server import quat
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task
 
 _GOALS_FOR_SUCCESS = 3
 _AXES = np.eye(3)

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task
 
 # Capture-point look-ahead (s), as MJPC.
 CAPTURE_TIME = 0.2

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task
 from recede.tasks.humanoid_stand.residual import balance_error
 
 _MIN_TORSO_M = 1.0

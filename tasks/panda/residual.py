@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from recede.server import quat
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task
 
 _POSITION_TOLERANCE_M = 0.03
 _ANGLE_TOLERANCE_RAD = np.deg2rad(30.0)

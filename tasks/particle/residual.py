@@ -11,7 +11,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task
 
 # Goals are drawn inside this square (m), away from the walls at +-0.29.
 _GOAL_RANGE = 0.25

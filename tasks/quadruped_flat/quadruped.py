@@ -7,7 +7,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task
 
 LEGS = ("front_left", "front_right", "rear_left", "rear_right")
 _GOALS_FOR_SUCCESS = 2

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task
 
 # New targets are drawn in this square around the origin (m), as MJPC's swimmer.
 _TARGET_RANGE = 0.8

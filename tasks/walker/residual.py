@@ -12,7 +12,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server.task import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task
 
 _MIN_HEIGHT_M = 1.0  # standing: the torso centre stays this high
 _MAX_TILT_RAD = np.deg2rad(30.0)

@@ -1,0 +1,8 @@
+"""What clients and the server share, beside the generated messages of :mod:`recede.v1`.
+
+``state`` is the State record, ``messages`` the conversions between arrays and messages,
+``streams`` the Zenoh key scheme and each stream's message type and encoding, ``zenoh_config``
+safe Zenoh sessions, ``policy`` the evaluation of a published plan. Nothing here imports the
+planning engine or MuJoCo; ``state`` and ``policy`` import numpy only, so the engine uses them
+without loading protobuf.
+"""

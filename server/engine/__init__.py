@@ -1,0 +1,9 @@
+"""The planning engine: everything that plans, and nothing that talks to a network.
+
+``spec``, ``settings`` and ``parameters`` read a task's MJCF into frozen configuration; ``task``
+and ``registry`` hold and find tasks; ``rollout``, ``cost``, ``norms``, ``derivatives``,
+``riccati``, ``tangent``, ``spline`` and ``quat`` are the numerics; ``planners`` the planner
+family; ``agent`` the in-process agent (a task, a planner and a plant state) that both network
+adapters sit on. Nothing here imports gRPC, Zenoh, protobuf or another ``recede.server``
+subpackage.
+"""

@@ -1,0 +1,718 @@
+"""The in-process agent: one task, one planner and one plant state.
+
+This is the object the gRPC servicer and the Zenoh publisher adapt; it knows nothing of either.
+It mirrors MJPC's agent service:
+
+* the plant is the task's model with its own timestep; planning uses a copy with
+  ``agent_timestep`` and ``agent_integrator``;
+* ``set_state`` writes the state, runs ``mj_forward`` and the task's transition;
+* ``planner_step`` runs planner iterations from the latest state under the latest cost snapshot;
+* ``get_action`` reads the last published policy without waiting for a running iteration;
+* ``step`` advances the plant one physics step with the policy (after the transition);
+* weights, parameters and mode are swapped in as a whole new :class:`CostConfig` between
+  iterations, so an iteration never sees half of a change.
+
+Thread safety: every method may be called from any thread. State and configuration changes are
+serialised by one lock; planner iterations by another, so actions and state stay readable while
+an iteration runs.
+
+Listeners (:class:`AgentListener`, e.g. the Zenoh publisher) hear of every state change and every
+planner iteration, in order, on the thread that caused it.
+"""
+
+from __future__ import annotations
+
+import collections
+import copy
+import logging
+import math
+import numbers
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from typing import Protocol
+
+import mujoco
+import numpy as np
+
+from recede.server.engine.cost import term_values
+from recede.server.engine.errors import InvalidArgumentError, NotFoundError
+from recede.server.engine.parameters import CostConfig
+from recede.server.engine.planners import (
+    IterationStats,
+    Planner,
+    PlanningProblem,
+    Trajectory,
+    planner_class,
+    settings_by_prefix,
+    planner_settings,
+)
+from recede.server.engine.registry import load_task
+from recede.server.engine.rollout import RolloutEngine
+from recede.server.engine.settings import AgentSettings, SettingsError, parse_settings, to_numerics
+from recede.server.engine.spec import SelectionParameter
+from recede.server.engine.state import State
+from recede.server.engine.task import Rollout, Task
+
+log = logging.getLogger("recede.server")
+
+HOME_KEYFRAME = "home"
+# CPUs background planning leaves to request handling (see start_planning).
+BACKGROUND_RESERVED_CPUS = 1
+# Upper bound on physics steps one averaged GetAction may simulate.
+_MAX_AVERAGING_STEPS = 100_000
+
+
+def _normalise_settings(
+    settings: Mapping[str, float | Sequence[float]] | None,
+) -> dict[str, tuple[float, ...]]:
+    out = {}
+    for name, value in (settings or {}).items():
+        values = tuple(float(v) for v in np.atleast_1d(np.asarray(value, dtype=float)))
+        out[name] = values
+    return out
+
+
+def _array(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """Validates a state field: exactly ``prod(shape)`` finite numbers (flat or shaped)."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(f"{name}: expected numbers, got {type(value).__name__}") from None
+    size = int(np.prod(shape))
+    if a.size != size or (a.ndim > 1 and a.shape != shape):
+        raise InvalidArgumentError(
+            f"{name}: expected {size} values (shape {shape}), got shape {a.shape}"
+        )
+    bad = np.flatnonzero(~np.isfinite(a.ravel()))
+    if bad.size:
+        raise InvalidArgumentError(
+            f"{name}: values must be finite, got {a.ravel()[bad[0]]} at index {bad[0]}"
+        )
+    return a.reshape(shape)
+
+
+class AgentListener(Protocol):
+    """Hears of an agent's state changes and planner iterations (e.g. to stream them).
+
+    Both calls run on the thread that caused the event while the agent holds the matching lock,
+    so they arrive in order and see a consistent agent; they must return quickly and must not
+    change the agent. An exception is logged and does not reach the agent's caller.
+    """
+
+    def on_state(self, agent: Agent, state: State, sequence: int) -> None:
+        """After ``state`` became the agent's state (``sequence`` counts state changes)."""
+
+    def on_iteration(self, agent: Agent, stats: IterationStats) -> None:
+        """After a planner iteration published its policy (candidate traces are still valid)."""
+
+
+class Agent:
+    """A task, a planner and a plant state.
+
+    Args:
+        task: a :class:`Task` or a registered task name.
+        planner: planner name or MJPC index; defaults to the task's ``agent_planner``.
+        settings: overrides of the task's settings by full numeric name
+            (``{"sampling_trajectories": 32, "agent_horizon": 1.0, "task_risk": 0.5}``).
+        seed: seeds the planner's and the transition's random generators.
+        nthread: rollout threads (None chooses by timing; see :class:`RolloutEngine`).
+
+    Raises:
+        NotFoundError: unknown task or planner.
+        InvalidArgumentError: an unknown or invalid setting.
+    """
+
+    def __init__(
+        self,
+        task: Task | str,
+        *,
+        planner: str | int | None = None,
+        settings: Mapping[str, float | Sequence[float]] | None = None,
+        seed: int = 0,
+        nthread: int | None = None,
+    ):
+        self.task = load_task(task) if isinstance(task, str) else task
+        self.model = self.task.model
+        self._data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)
+        self._seed = np.random.SeedSequence(seed)
+        planner_seed, task_seed = self._seed.spawn(2)
+        self._task_rng = np.random.default_rng(task_seed)
+        self._nthread = nthread
+        self._lock = threading.RLock()  # plant data, state and config
+        self._plan_lock = threading.Lock()  # planner iterations
+        self._stats: IterationStats | None = None
+        self._background: _BackgroundPlanner | None = None
+        self._listeners: tuple[AgentListener, ...] = ()
+        self._sequence = 0  # state changes so far
+        self.planner: Planner | None = None
+        self._build_planner(planner, settings, planner_seed)
+        self._config = self._defaults
+        self.reset()
+
+    def _build_planner(self, planner, settings, seed: np.random.SeedSequence) -> None:
+        """Parses settings and builds the planning model and planner (holding no lock)."""
+        spec = self.task.spec
+        overrides = _normalise_settings(settings)
+        prefixes = ("agent_", "task_risk") + tuple(p + "_" for p in settings_by_prefix())
+        for name in overrides:
+            if not name.startswith(prefixes):
+                raise InvalidArgumentError(
+                    f"unknown setting '{name}': overrides take agent_*, task_risk or a planner's "
+                    f"settings ({', '.join(p + '_*' for p in settings_by_prefix())})"
+                )
+        try:
+            agent_settings = parse_settings(AgentSettings, "agent", overrides, base=spec.agent)
+            cls = planner_class(planner if planner is not None else agent_settings.planner)
+            planner_config = planner_settings(cls, spec.planner_numerics, overrides)
+        except SettingsError as e:
+            raise InvalidArgumentError(str(e)) from None
+        defaults = CostConfig.defaults(spec)
+        if "task_risk" in overrides:
+            risk = overrides["task_risk"]
+            if len(risk) != 1 or not math.isfinite(risk[0]):
+                raise InvalidArgumentError(f"setting 'task_risk' takes one finite value, got {risk}")
+            defaults = CostConfig(defaults.weights, risk[0], defaults.params)
+
+        planning_model = copy.deepcopy(self.model)
+        planning_model.opt.timestep = agent_settings.timestep
+        if agent_settings.integrator >= 0:
+            planning_model.opt.integrator = agent_settings.integrator
+        if agent_settings.differentiable == 1 or (
+            agent_settings.differentiable == -1 and cls.differentiable
+        ):
+            # Smoother contact impedance makes finite-difference derivatives informative (MJPC's
+            # MakeDifferentiable); only the planning copy changes, never the plant.
+            for field in ("geom_solimp", "jnt_solimp", "pair_solimp"):
+                getattr(planning_model, field)[:, 0] = 0.0
+        problem = PlanningProblem(
+            task=self.task,
+            model=planning_model,
+            engine=RolloutEngine(planning_model, self._nthread),
+            horizon_steps=agent_settings.horizon_steps,
+            ctrl_lower=self.model.actuator_ctrlrange[:, 0].copy(),
+            ctrl_upper=self.model.actuator_ctrlrange[:, 1].copy(),
+        )
+        try:
+            new_planner = cls(problem, planner_config, np.random.default_rng(seed))
+        except Exception:
+            problem.engine.close()
+            raise
+        old, self.planner = self.planner, new_planner
+        self.settings: AgentSettings = agent_settings
+        self.planning_model = planning_model
+        self._defaults = defaults
+        if old is not None:
+            old.close()
+
+    def set_planner(
+        self,
+        planner: str | int,
+        settings: Mapping[str, float | Sequence[float]] | None = None,
+    ) -> None:
+        """Switches planner (and settings) at run time; the plan starts over, state is kept.
+
+        Raises:
+            NotFoundError, InvalidArgumentError: nothing changes.
+        """
+        background = self._background is not None
+        self.stop_planning()
+        with self._plan_lock, self._lock:
+            self._build_planner(planner, settings, self._seed.spawn(1)[0])
+            self.planner.reset(self._data.ctrl.copy() if self.model.nu else None)
+            self._stats = None
+        if background:
+            self.start_planning()
+
+    def planner_settings(self) -> dict[str, tuple[float, ...]]:
+        """The active planner's and the agent's settings, by full numeric name."""
+        out = to_numerics(self.settings, "agent")
+        out.update(to_numerics(self.planner.settings, self.planner.prefix))
+        out["task_risk"] = (self._config.risk,)
+        return out
+
+    # -- listeners ------------------------------------------------------------------------------
+
+    def add_listener(self, listener: AgentListener) -> None:
+        """Adds a listener of state changes and planner iterations."""
+        with self._plan_lock, self._lock:
+            self._listeners = self._listeners + (listener,)
+
+    def remove_listener(self, listener: AgentListener) -> None:
+        """Removes a listener (no error if absent); no call to it starts after this returns."""
+        with self._plan_lock, self._lock:
+            self._listeners = tuple(x for x in self._listeners if x is not listener)
+
+    @property
+    def sequence(self) -> int:
+        """How many state changes the agent has had (reset and every set, update and step)."""
+        return self._sequence
+
+    @property
+    def versioned_state(self) -> tuple[State, int]:
+        """The latest state and its :attr:`sequence`, read together."""
+        return self._versioned
+
+    def _notify(self, method: str, *args: object) -> None:
+        for listener in self._listeners:
+            try:
+                getattr(listener, method)(self, *args)
+            except Exception:  # a listener's bug must not break planning or requests
+                log.exception("agent listener %s.%s failed", type(listener).__name__, method)
+
+    def _state_changed(self, state: State) -> State:
+        """Records a new state snapshot and tells the listeners (holding the state lock)."""
+        self._state = state
+        self._sequence += 1
+        self._versioned = (state, self._sequence)
+        if self._listeners:
+            self._notify("on_state", state, self._sequence)
+        return state
+
+    # -- background planning ---------------------------------------------------------------------
+
+    @property
+    def planning(self) -> bool:
+        """Whether background planning is running (False once an iteration failed)."""
+        return self._background is not None and self._background.alive
+
+    def start_planning(self) -> None:
+        """Plans continuously in a background thread from the latest state (idempotent).
+
+        While it plans, its rollouts leave one CPU free (on machines with more than one), so
+        requests to read actions and write states are answered promptly. On the project's
+        2-core machine (cartpole, BENCHMARKS.md) this moved a SetState + GetAction round trip
+        over gRPC from p50 3.0-4.4 / p99 11-14 ms to p50 1.7-2.1 / p99 8.6-9.5 ms, for 25-35 %
+        fewer iterations per second.
+        """
+        if self._background is not None and not self._background.alive:
+            self.stop_planning()  # an iteration failed: start over
+        if self._background is None:
+            self.planner.problem.engine.reserve_cpus(BACKGROUND_RESERVED_CPUS)
+            self._background = _BackgroundPlanner(self)
+
+    def stop_planning(self) -> None:
+        """Stops background planning and waits for the running iteration (idempotent)."""
+        background, self._background = self._background, None
+        if background is not None:
+            background.stop()
+            self.planner.problem.engine.reserve_cpus(0)
+
+    @property
+    def iterations_per_second(self) -> float:
+        """Background planning rate over the last second (0 when not planning)."""
+        return 0.0 if self._background is None else self._background.rate()
+
+    # -- lifecycle ------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Resets the plant to the ``home`` keyframe (if any) and clears the plan.
+
+        Weights, parameters and mode are kept (as MJPC's Reset).
+        """
+        with self._plan_lock, self._lock:
+            key = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, HOME_KEYFRAME)
+            if key >= 0:
+                mujoco.mj_resetDataKeyframe(self.model, self._data, key)
+            else:
+                mujoco.mj_resetData(self.model, self._data)
+            mujoco.mj_forward(self.model, self._data)
+            initial = self._data.ctrl.copy() if key >= 0 and self.model.nu else None
+            self.planner.reset(initial)
+            self._stats = None
+            self._state_changed(State.from_data(self._data))
+
+    def close(self) -> None:
+        """Stops background planning and releases the planner's threads."""
+        self.stop_planning()
+        self.planner.close()
+
+    def __enter__(self) -> Agent:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- state ----------------------------------------------------------------------------------
+
+    @property
+    def state(self) -> State:
+        """The latest state snapshot."""
+        return self._state
+
+    def set_state(
+        self,
+        *,
+        time: float | None = None,
+        qpos: object = None,
+        qvel: object = None,
+        act: object = None,
+        mocap_pos: object = None,
+        mocap_quat: object = None,
+        userdata: object = None,
+    ) -> State:
+        """Sets any part of the state; then ``mj_forward`` and the task's transition run.
+
+        Every given field is validated before anything changes: a rejected call leaves the state
+        as it was. Mocap quaternions are normalised.
+
+        Returns:
+            The new state.
+
+        Raises:
+            InvalidArgumentError: naming the field, the expected and the received size, or a
+                non-finite value.
+        """
+        checked = self._check_state(time, qpos, qvel, act, mocap_pos, mocap_quat, userdata)
+        with self._lock:
+            self._write_state(checked)
+            return self._finish_state_change()
+
+    def _check_state(self, time, qpos, qvel, act, mocap_pos, mocap_quat, userdata) -> dict:
+        """Validates state fields; returns those given, shaped (mocap quaternions normalised)."""
+        m = self.model
+        checked: dict = {}
+        for name, value, shape in (
+            ("qpos", qpos, (m.nq,)),
+            ("qvel", qvel, (m.nv,)),
+            ("act", act, (m.na,)),
+            ("mocap_pos", mocap_pos, (m.nmocap, 3)),
+            ("mocap_quat", mocap_quat, (m.nmocap, 4)),
+            ("userdata", userdata, (m.nuserdata,)),
+        ):
+            if value is not None:
+                checked[name] = _array(name, value, shape)
+        if "mocap_quat" in checked:
+            q = checked["mocap_quat"]
+            norms = np.linalg.norm(q, axis=1)
+            if np.any(norms == 0.0):
+                raise InvalidArgumentError("mocap_quat: quaternions must be non-zero")
+            checked["mocap_quat"] = q / norms[:, None]
+        if time is not None:
+            time = float(time)
+            if not math.isfinite(time):
+                raise InvalidArgumentError(f"time: must be finite, got {time}")
+            checked["time"] = time
+        return checked
+
+    def _write_state(self, checked: dict) -> None:
+        d = self._data
+        for name, value in checked.items():
+            if name == "time":
+                d.time = value
+            else:
+                getattr(d, name)[:] = value
+
+    def _finish_state_change(self) -> State:
+        mujoco.mj_forward(self.model, self._data)
+        self._transition()
+        return self._state_changed(State.from_data(self._data))
+
+    def update(
+        self,
+        state: Mapping[str, object] | None = None,
+        cost_weights: Mapping[str, float] | None = None,
+        parameters: Mapping[str, float | int | str] | None = None,
+        mode: str | None = None,
+        mocap: Mapping[str, tuple[object, object]] | None = None,
+    ) -> State:
+        """Applies state, weights, parameters, mode and mocap poses together, or nothing.
+
+        Everything is validated first; then all changes land under one lock, so no planner
+        iteration or reader sees part of them.
+
+        Args:
+            state: ``set_state`` keyword arguments.
+            cost_weights: term name to weight.
+            parameters: task parameter name to value.
+            mode: mode name.
+            mocap: mocap body name to ``(pos or None, quat or None)``, applied after ``state``.
+
+        Returns:
+            The new state.
+        """
+        state = dict(state or {})
+        checked = self._check_state(*(state.pop(k, None) for k in (
+            "time", "qpos", "qvel", "act", "mocap_pos", "mocap_quat", "userdata")))
+        if state:
+            raise InvalidArgumentError(f"state: unknown field(s) {', '.join(state)}")
+        poses = []
+        mocap_ids = {
+            mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, b): int(i)
+            for b, i in enumerate(self.model.body_mocapid) if i >= 0
+        }
+        for body, (pos, quat) in (mocap or {}).items():
+            if body not in mocap_ids:
+                raise NotFoundError("mocap body", body, mocap_ids)
+            index = mocap_ids[body]
+            pos = None if pos is None or not len(pos) else _array(f"mocap['{body}'].pos", pos, (3,))
+            quat = None if quat is None or not len(quat) else _array(
+                f"mocap['{body}'].quat", quat, (4,))
+            if quat is not None:
+                if not np.linalg.norm(quat) > 0:
+                    raise InvalidArgumentError(f"mocap['{body}'].quat: must be non-zero")
+                quat = quat / np.linalg.norm(quat)
+            poses.append((index, pos, quat))
+        with self._lock:
+            config = self._config
+            if cost_weights:
+                config = config.with_weights(self.task.spec, cost_weights)
+            if parameters:
+                config = config.with_parameters(self.task.spec, parameters)
+            if mode is not None:
+                config = config.with_mode(self.task.spec, mode)
+            self._write_state(checked)
+            for index, pos, quat in poses:
+                if pos is not None:
+                    self._data.mocap_pos[index] = pos
+                if quat is not None:
+                    self._data.mocap_quat[index] = quat
+            self._config = config
+            return self._finish_state_change()
+
+    def _transition(self) -> None:
+        """Runs the task's transition on the forwarded plant data (holding the lock)."""
+        params = self._config.params
+        mode = self.task.transition(self.model, self._data, params, self._task_rng)
+        if mode != params.mode_index:
+            self._config = self._config.with_mode(self.task.spec, int(mode))
+
+    # -- planning and actions -------------------------------------------------------------------
+
+    def planner_step(self, iterations: int = 1) -> IterationStats:
+        """Runs planner iterations from the latest state and cost snapshot.
+
+        Args:
+            iterations: how many (>= 1).
+
+        Returns:
+            The last iteration's statistics.
+        """
+        whole = isinstance(iterations, numbers.Real) and not isinstance(iterations, bool) and (
+            math.isfinite(iterations) and int(iterations) == iterations)
+        if not whole or iterations < 1:
+            raise InvalidArgumentError(f"iterations: expected an integer >= 1, got {iterations}")
+        with self._plan_lock:
+            for _ in range(int(iterations)):
+                stats = self.planner.optimize(self._state, self._config)
+                self._stats = stats
+                if self._listeners:
+                    self._notify("on_iteration", stats)
+            return stats
+
+    @property
+    def stats(self) -> IterationStats | None:
+        """Statistics of the last planning iteration (None before the first)."""
+        return self._stats
+
+    def get_action(
+        self,
+        time: float | None = None,
+        averaging_duration: float = 0.0,
+        nominal_action: bool = False,
+        use_previous_policy: bool = False,
+    ) -> np.ndarray:
+        """The policy's action; never waits for a running planner iteration.
+
+        Args:
+            time: absolute time (s); defaults to the state's time.
+            averaging_duration: if > 0, the mean action over ``[time, time + duration)`` at the
+                plant's timestep, simulating the plant from the current state for feedback
+                policies (the state is not changed).
+            nominal_action: ignore state feedback (the open-loop plan).
+            use_previous_policy: use the policy from before the last iteration.
+
+        Returns:
+            ``(nu,)`` the action, within the control range.
+        """
+        state = self._state
+        t = state.time if time is None else float(time)
+        duration = float(averaging_duration)
+        if not math.isfinite(t):
+            raise InvalidArgumentError(f"time: must be finite, got {t}")
+        if not (math.isfinite(duration) and duration >= 0.0):
+            raise InvalidArgumentError(
+                f"averaging_duration: must be finite and >= 0, got {duration}"
+            )
+        policy = self.planner.previous_policy if use_previous_policy else self.planner.policy
+        if duration == 0.0:
+            return policy.action(t, None if nominal_action else state)
+        dt = self.model.opt.timestep
+        steps = max(1, math.ceil(duration / dt - 1e-9))
+        if steps > _MAX_AVERAGING_STEPS:
+            raise InvalidArgumentError(
+                f"averaging_duration: at most {_MAX_AVERAGING_STEPS * dt:g} s "
+                f"({_MAX_AVERAGING_STEPS} plant steps), got {duration}"
+            )
+        if nominal_action or not policy.uses_state:
+            return policy.actions(t + np.arange(steps) * dt).mean(axis=0)
+        return self._averaged_feedback_action(policy, state, t, steps)
+
+    def _averaged_feedback_action(self, policy, state: State, t: float, steps: int) -> np.ndarray:
+        # Closed-loop simulation of a feedback policy on scratch data (an API call, not a
+        # planner's inner loop). Transitions are not run, as in MJPC.
+        with self._lock:
+            d = self._scratch
+            mujoco.mj_resetData(self.model, d)
+            state.to_data(d)
+            d.time = t
+            total = np.zeros(self.model.nu)
+            for _ in range(steps):
+                a = policy.action(d.time, State.from_data(d))
+                total += a
+                d.ctrl[:] = a
+                mujoco.mj_step(self.model, d)
+            return total / steps
+
+    def step(self, use_previous_policy: bool = False) -> State:
+        """Advances the plant one physics step: transition, action from the policy, ``mj_step``.
+
+        Args:
+            use_previous_policy: act with the policy from before the last iteration (to simulate
+                planning delay).
+
+        Returns:
+            The new state.
+        """
+        with self._lock:
+            m, d = self.model, self._data
+            mujoco.mj_forward(m, d)
+            self._transition()
+            policy = self.planner.previous_policy if use_previous_policy else self.planner.policy
+            state = State.from_data(d) if policy.uses_state else None
+            d.ctrl[:] = policy.action(d.time, state)
+            mujoco.mj_step(m, d)
+            return self._state_changed(State.from_data(d))
+
+    def best_trajectory(self) -> Trajectory | None:
+        """The latest plan's predicted trajectory (None before the first iteration)."""
+        return self.planner.best_trajectory()
+
+    # -- costs ----------------------------------------------------------------------------------
+
+    def residuals(self) -> dict[str, np.ndarray]:
+        """Each cost term's residual at the current state and last action."""
+        with self._lock:
+            mujoco.mj_forward(self.model, self._data)
+            rollout = Rollout.from_data(self.model, self._data)
+            config = self._config
+        r = self.task.residuals(rollout, config.params)[0, 0]
+        return {t.name: r[t.slice].copy() for t in self.task.spec.terms}
+
+    def cost_term_values(self) -> dict[str, float]:
+        """Each term's unweighted norm at the current state (as MJPC's GetCostValuesAndWeights)."""
+        r = np.concatenate(list(self.residuals().values()))
+        values = term_values(self.task.spec.terms, r)
+        return {t.name: float(v) for t, v in zip(self.task.spec.terms, values)}
+
+    def total_cost(self) -> float:
+        """``sum_i w_i n_i`` at the current state (no risk transform)."""
+        values = self.cost_term_values()
+        return float(sum(w * values[n] for n, w in self.cost_weights.items()))
+
+    @property
+    def cost_weights(self) -> dict[str, float]:
+        """Current weight of each term."""
+        return {t.name: float(w) for t, w in zip(self.task.spec.terms, self._config.weights)}
+
+    def set_cost_weights(self, weights: Mapping[str, float], reset_to_defaults: bool = False) -> None:
+        """Changes weights; with ``reset_to_defaults`` the others return to the task's defaults.
+
+        Raises:
+            NotFoundError: an unknown term (nothing changes).
+            InvalidArgumentError: a negative or non-finite weight (nothing changes).
+        """
+        with self._lock:
+            base = self._config
+            if reset_to_defaults:
+                base = CostConfig(self._defaults.weights, base.risk, base.params)
+            self._config = base.with_weights(self.task.spec, weights)
+
+    @property
+    def config(self) -> CostConfig:
+        """The current cost snapshot."""
+        return self._config
+
+    def task_parameters(self) -> dict[str, float | str]:
+        """Current task parameters: numbers, or the chosen option's name for selections."""
+        out: dict[str, float | str] = {}
+        params = self._config.params
+        for p in self.task.spec.parameters:
+            out[p.name] = p.options[params[p.name]] if isinstance(p, SelectionParameter) else (
+                float(params[p.name])
+            )
+        return out
+
+    def set_task_parameters(self, parameters: Mapping[str, float | int | str]) -> None:
+        """Changes task parameters (numbers, or option names/indices for selections).
+
+        Raises:
+            NotFoundError, InvalidArgumentError, OutOfRangeError: nothing changes.
+        """
+        with self._lock:
+            self._config = self._config.with_parameters(self.task.spec, parameters)
+
+    @property
+    def mode(self) -> str:
+        """The current mode's name."""
+        return self._config.params.mode
+
+    @property
+    def modes(self) -> tuple[str, ...]:
+        """All mode names."""
+        return self.task.spec.modes
+
+    def set_mode(self, mode: str | int) -> None:
+        """Switches mode by exact name or index.
+
+        Raises:
+            NotFoundError: listing the modes.
+        """
+        with self._lock:
+            self._config = self._config.with_mode(self.task.spec, mode)
+
+
+class _BackgroundPlanner:
+    """A thread that runs planner iterations back to back until stopped (or an iteration fails).
+
+    ``rate()`` counts the iterations that ended within the last second. An iteration that raises
+    ends the thread: the error is logged and kept in ``error``, and the agent stops reporting
+    that it plans.
+    """
+
+    def __init__(self, agent: Agent):
+        self._agent = agent
+        self._stop = threading.Event()
+        self._times: collections.deque[float] = collections.deque()  # ends of recent iterations
+        self._times_lock = threading.Lock()
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="recede-planner", daemon=True)
+        self._thread.start()
+
+    @property
+    def alive(self) -> bool:
+        """Whether the planning thread still runs."""
+        return self._thread.is_alive()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self._agent.planner_step()
+                now = time.perf_counter()
+                with self._times_lock:
+                    self._times.append(now)
+                    while now - self._times[0] > 1.0:
+                        self._times.popleft()
+        except BaseException as e:  # the server keeps running; the agent stops planning
+            log.exception("background planning stopped: an iteration failed")
+            self.error = e
+
+    def rate(self) -> float:
+        now = time.perf_counter()
+        with self._times_lock:
+            return float(sum(1 for t in self._times if now - t <= 1.0))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()

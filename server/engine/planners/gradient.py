@@ -1,0 +1,136 @@
+"""Gradient descent on a spline of actions (MJPC's "Gradient" planner).
+
+Each iteration resamples the current plan at the current time onto ``S`` nodes ``theta``, rolls
+it out, and computes the gradient of the total return with respect to the actions at the knots
+by a backward (adjoint) pass over the trajectory's derivatives
+(:func:`recede.server.engine.derivatives.return_gradient`). The spline is linear in its nodes, so the
+gradient with respect to the nodes is exact: ``dJ/dtheta = W^T dJ/du`` with ``W`` the
+interpolation matrix from nodes to knot actions. A line search over step sizes
+``alpha = 1 .. min_linesearch_step`` (log-spaced) and 0 rolls all candidates
+``clip(theta + alpha delta)`` out in one batch; the best non-failed candidate wins.
+
+The direction ``delta`` is the negative gradient scaled so that its largest entry, relative to
+its actuator's half control range, is 1: at ``alpha = 1`` some node moves by half its range.
+MJPC steps along the raw gradient, whose useful step sizes then depend on the cost's scale (its
+README's known limitation); the scaled direction makes the line search's range fit every task.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass
+
+import numpy as np
+
+from recede.server.engine.cost import evaluate
+from recede.server.engine.derivatives import DerivativeEngine, return_gradient
+from recede.server.engine.parameters import CostConfig
+from recede.server.engine.planners.base import (
+    IterationStats,
+    Planner,
+    PlanningProblem,
+    line_search_steps,
+    trajectory_of,
+)
+from recede.server.engine.settings import setting
+from recede.server.engine.spline import KnotSchedule, SplinePolicy
+from recede.server.engine.state import State
+
+
+@dataclass(frozen=True)
+class GradientSettings:
+    """The ``gradient_*`` settings."""
+
+    trajectories: int = setting(32, kind=int, lower=2, upper=512,
+                                doc="line-search candidates per iteration")
+    spline_points: int = setting(10, kind=int, lower=1, upper=512, doc="spline nodes of the plan")
+    representation: int = setting(1, kind=int, choices={0: "zero", 1: "linear", 2: "cubic"},
+                                  doc="spline interpolation")
+    derivative_skip: int = setting(
+        0, kind=int, lower=0, doc="differentiate every (skip+1)-th knot, interpolate the rest")
+    fd_epsilon: float = setting(1e-6, lower=0.0, lower_open=True,
+                                doc="finite-difference step of mjd_transitionFD")
+    fd_centered: bool = setting(False, kind=bool, doc="centred (1) or forward (0) differences")
+    min_linesearch_step: float = setting(1e-6, lower=0.0, lower_open=True, upper=1.0,
+                                         doc="smallest line-search step (of half the range)")
+
+
+class GradientPlanner(Planner):
+    """Gradient descent with an exact spline gradient and a batched line search."""
+
+    name = "gradient"
+    index = 1
+    prefix = "gradient"
+    settings_type = GradientSettings
+    differentiable = True
+
+    def __init__(self, problem: PlanningProblem, settings: GradientSettings,
+                 rng: np.random.Generator):
+        super().__init__(problem, settings, rng)
+        self.derivatives = DerivativeEngine.for_planner(problem.task, problem.model, settings)
+        self.knots = KnotSchedule(problem.duration, problem.horizon_steps, problem.timestep,
+                                  settings.spline_points, settings.representation,
+                                  problem.ctrl_lower, problem.ctrl_upper)
+        self._steps = line_search_steps(settings.trajectories, settings.min_linesearch_step)
+        self.reset()
+
+    def reset(self, initial_action: np.ndarray | None = None) -> None:
+        p = self.problem
+        self._restart(SplinePolicy.initial(initial_action, self.settings.representation,
+                                           p.ctrl_lower, p.ctrl_upper))
+
+    def close(self) -> None:
+        super().close()
+        self.derivatives.close()
+
+    def optimize(self, start: State, config: CostConfig) -> IterationStats:
+        t_begin = _time.perf_counter()
+        p, s = self.problem, self.settings
+        lo, hi = p.ctrl_lower, p.ctrl_upper
+        terms = p.task.spec.terms
+        phases: dict[str, float] = {}
+
+        # 1. Nominal: the plan resampled at the current time, rolled out.
+        t0 = _time.perf_counter()
+        nodes = start.time + self.knots.node_offsets
+        theta = self._policy.actions(nodes)  # (S, nu)
+        rollout, failed = p.engine.rollout(start, self.knots.actions(theta[None]))
+        ev = evaluate(terms, config.weights, config.risk, p.task.residuals(rollout, config.params),
+                      failed)
+        nominal_return = float(ev.returns[0])
+        phases["nominal"] = _time.perf_counter() - t0
+        if not math.isfinite(nominal_return):
+            return self._stats(t_begin, nominal_return, nominal_return, 0, 1, 1,
+                               phases["nominal"], phases)
+        traj = rollout.row(0)
+
+        # 2. The exact gradient with respect to the nodes.
+        t0 = _time.perf_counter()
+        d = self.derivatives.compute(traj, config)
+        du, _ = return_gradient(d)
+        grad = self.knots.matrix.T @ du  # (S, nu)
+        phases["derivatives"] = _time.perf_counter() - t0
+        phases["derivatives.transition"] = d.transition_seconds
+        half_range = 0.5 * (hi - lo)
+        largest = np.abs(grad / half_range).max()
+        if not (np.isfinite(grad).all() and largest > 0.0):
+            return self._stats(t_begin, nominal_return, nominal_return, 0, 0, 1,
+                               phases["nominal"], phases)
+        direction = -grad / largest  # the largest node step at alpha = 1 is half its range
+
+        # 3. Line search: every step size in one batch.
+        t0 = _time.perf_counter()
+        values = np.clip(theta[None] + self._steps[:, None, None] * direction[None], lo, hi)
+        trial, failed = p.engine.rollout(start, self.knots.actions(values))
+        ev = evaluate(terms, config.weights, config.risk, p.task.residuals(trial, config.params),
+                      failed)
+        # The last step is alpha = 0: the nominal itself, rolled out again in the batch, so the
+        # winner is never worse than the nominal (and finite, as the nominal is).
+        winner = int(np.argmin(ev.returns))
+        phases["linesearch"] = _time.perf_counter() - t0
+        best = float(ev.returns[winner])
+        self._publish(SplinePolicy(nodes, values[winner], s.representation, lo, hi),
+                      trajectory_of(trial, winner, ev, p.task.spec.traces), trial)
+        return self._stats(t_begin, best, nominal_return, winner, int(ev.failed.sum()),
+                           1 + len(self._steps), phases["nominal"] + phases["linesearch"], phases)

@@ -1,0 +1,87 @@
+"""Conversions between engine objects and the gRPC adapter's ``recede.v1`` messages.
+
+The array and state conversions that clients use too live in :mod:`recede.protocol.messages`;
+this module holds what only the server converts: requests into engine arguments, and plans,
+statistics and agent descriptions into responses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+
+from recede.protocol.messages import tensor
+from recede.server.engine.errors import InvalidArgumentError
+from recede.server.engine.planners import Trajectory
+from recede.server.engine.spec import SelectionParameter
+from recede.v1 import agent_pb2 as pb
+
+
+def settings_dict(settings: Mapping[str, pb.Values]) -> dict[str, list[float]]:
+    """Settings overrides of a ``map<string, Values>``."""
+    out = {}
+    for name, values in settings.items():
+        if not len(values.values):
+            raise InvalidArgumentError(f"settings['{name}']: expected at least one value")
+        out[name] = list(values.values)
+    return out
+
+
+def parameter_value(name: str, value: pb.TaskParameterValue) -> float | str:
+    """The Python value of a TaskParameterValue."""
+    which = value.WhichOneof("value")
+    if which is None:
+        raise InvalidArgumentError(f"parameters['{name}']: missing value (numeric or selection)")
+    return value.numeric if which == "numeric" else value.selection
+
+
+def trajectory_message(traj: Trajectory | None) -> pb.GetBestTrajectoryResponse:
+    """A GetBestTrajectoryResponse (empty with steps = 0 before the first plan)."""
+    if traj is None:
+        return pb.GetBestTrajectoryResponse()  # every field at its default: steps = 0
+    return pb.GetBestTrajectoryResponse(
+        steps=len(traj.times), times=tensor(traj.times), states=tensor(traj.states),
+        actions=tensor(traj.actions), costs=tensor(traj.costs), traces=tensor(traj.traces),
+        total_return=traj.total_return,
+    )
+
+
+def describe_agent(agent_id: str, agent, stream_key: str = "") -> pb.CreateAgentResponse:
+    """What CreateAgent returns: dimensions, cost terms, parameters and modes."""
+    import mujoco
+
+    m, spec = agent.model, agent.task.spec
+    name = lambda obj, i: mujoco.mj_id2name(m, obj, i) or ""  # noqa: E731
+    mocap_bodies = [name(mujoco.mjtObj.mjOBJ_BODY, b) for b in range(m.nbody)
+                    if m.body_mocapid[b] >= 0]
+    parameters = []
+    for p in spec.parameters:
+        if isinstance(p, SelectionParameter):
+            parameters.append(pb.ParameterInfo(name=p.name, options=list(p.options),
+                                               option_index=p.index))
+        else:
+            parameters.append(pb.ParameterInfo(name=p.name, value=p.value, lower=p.lower,
+                                               upper=p.upper))
+    return pb.CreateAgentResponse(
+        agent_id=agent_id,
+        task_id=agent.task.name,
+        planner=agent.planner.name,
+        model=pb.ModelInfo(
+            nq=m.nq, nv=m.nv, na=m.na, nu=m.nu, nmocap=m.nmocap, nuserdata=m.nuserdata,
+            nsensordata=m.nsensordata, timestep=m.opt.timestep,
+            planning_timestep=agent.settings.timestep,
+            horizon_steps=agent.settings.horizon_steps,
+            actuators=[name(mujoco.mjtObj.mjOBJ_ACTUATOR, i) for i in range(m.nu)],
+            ctrl_range=tensor(m.actuator_ctrlrange), mocap_bodies=mocap_bodies,
+        ),
+        cost_terms=[
+            pb.CostTermInfo(name=t.name, dim=t.dim, norm=int(t.norm), weight=t.weight,
+                            weight_lower=t.weight_range[0], weight_upper=t.weight_range[1],
+                            params=list(t.params))
+            for t in spec.terms
+        ],
+        parameters=parameters,
+        modes=list(spec.modes),
+        stream_key=stream_key,
+    )
+

@@ -1,0 +1,391 @@
+"""The gRPC adapter: ``recede.v1.Agent`` over in-process :class:`~recede.server.engine.agent.Agent` objects.
+
+Thin by design: each RPC validates its agent id, converts the request (:mod:`recede.server.wire`),
+calls the agent and converts the answer. Engine errors map to status codes in one place
+(:func:`_rpc`); an unexpected exception becomes INTERNAL and the server keeps running.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import logging
+import threading
+import time
+import xml.etree.ElementTree as ElementTree
+from collections.abc import Callable
+
+import grpc
+import numpy as np
+
+from recede.protocol import messages
+from recede.server.rpc import convert
+from recede.server.engine.agent import Agent
+from recede.server.engine.errors import (
+    FailedPreconditionError,
+    InvalidArgumentError,
+    NotFoundError,
+    OutOfRangeError,
+)
+from recede.server.engine.planners import PLANNERS, planner_class
+from recede.server.engine.registry import task_definition, task_definitions
+from recede.server.engine.settings import SettingsError, documented
+from recede.server.engine.spec import TaskSpecError
+from recede.v1 import agent_pb2 as pb
+from recede.v1 import agent_pb2_grpc
+
+log = logging.getLogger("recede.server")
+
+# MJCF attributes that name files: a client's model must not reach the server's disk.
+_FILE_ATTRIBUTES = ("file", "meshdir", "texturedir", "assetdir")
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("recede")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        return "unknown"
+
+
+class ResourceExhaustedError(Exception):
+    """The server holds as many agents as it may."""
+
+
+def _call(method: Callable, self, request, context):
+    """Runs one RPC handler, mapping engine errors to gRPC status codes.
+
+    A plain function called on every request (rather than logic inside the decorator's closure)
+    so that each request runs the mapping as it is now, which is also what mutation testing
+    needs to see a change to it.
+    """
+    try:
+        return method(self, request, context)
+    except NotFoundError as e:
+        context.abort(grpc.StatusCode.NOT_FOUND, str(e))
+    except OutOfRangeError as e:
+        context.abort(grpc.StatusCode.OUT_OF_RANGE, str(e))
+    except (InvalidArgumentError, TaskSpecError, SettingsError) as e:
+        context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+    except FailedPreconditionError as e:
+        context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+    except ResourceExhaustedError as e:
+        context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e))
+    except NotImplementedError as e:
+        context.abort(grpc.StatusCode.UNIMPLEMENTED, str(e))
+    except Exception as e:  # a bug: report it, keep serving
+        log.exception("%s failed", method.__name__)
+        context.abort(grpc.StatusCode.INTERNAL, f"{type(e).__name__}: {e}")
+
+
+def _rpc(method: Callable) -> Callable:
+    """Maps engine errors to gRPC status codes; never lets an exception kill the server."""
+
+    @functools.wraps(method)
+    def wrapper(self, request, context):
+        return _call(method, self, request, context)
+
+    return wrapper
+
+
+def check_model_xml(xml: str) -> None:
+    """Rejects client MJCF that would read files on the server (includes, meshes, textures).
+
+    Raises:
+        InvalidArgumentError: naming the element and attribute.
+    """
+    try:
+        root = ElementTree.fromstring(xml)
+    except ElementTree.ParseError as e:
+        raise InvalidArgumentError(f"model.xml: malformed XML: {e}") from None
+    for element in root.iter():
+        for attribute in _FILE_ATTRIBUTES:
+            if attribute in element.attrib:
+                raise InvalidArgumentError(
+                    f"model.xml: <{element.tag} {attribute}=\"{element.attrib[attribute]}\"> would "
+                    "read the server's files; send a self-contained model (inline includes, or "
+                    "send mjb)"
+                )
+
+
+class AgentService(agent_pb2_grpc.AgentServicer):
+    """Hosts many agents, each with its own task, planner and state.
+
+    Args:
+        max_agents: agents the server may hold at once (RESOURCE_EXHAUSTED beyond).
+        nthread: rollout threads per agent (None chooses by timing).
+        on_change: called with ``(agent_id, agent)`` when an agent is created and with
+            ``(agent_id, None)`` before it is closed; returns the agent's stream key (the Zenoh
+            key prefix of its streams, "" when nothing streams it).
+        server_info: what GetServerInfo answers.
+    """
+
+    def __init__(self, max_agents: int = 16, nthread: int | None = None,
+                 on_change: Callable[[str, Agent | None], str] | None = None,
+                 server_info: pb.GetServerInfoResponse | None = None):
+        self.max_agents = max_agents
+        self._nthread = nthread
+        self._agents: dict[str, Agent] = {}
+        self._stream_keys: dict[str, str] = {}
+        self._lock = threading.Lock()
+        self._ids = itertools.count(1)
+        self._on_change = on_change or (lambda agent_id, agent: "")
+        self._server_info = server_info or pb.GetServerInfoResponse(version=_version())
+
+    def agent(self, agent_id: str) -> Agent:
+        """An agent by id.
+
+        Raises:
+            NotFoundError: listing the agents.
+        """
+        with self._lock:
+            agent = self._agents.get(agent_id)
+            if agent is None:
+                raise NotFoundError("agent", agent_id, self._agents)
+            return agent
+
+    def close(self) -> None:
+        """Closes every agent."""
+        with self._lock:
+            agents, self._agents = list(self._agents.items()), {}
+        for agent_id, agent in agents:
+            self._on_change(agent_id, None)
+            agent.close()
+
+    # -- lifecycle ------------------------------------------------------------------------------
+
+    @_rpc
+    def CreateAgent(self, request, context):
+        definition = task_definition(request.task_id)
+        which = request.model.WhichOneof("source") if request.HasField("model") else None
+        if which is None:
+            task = definition.load()
+        else:
+            if which == "xml":
+                check_model_xml(request.model.xml)
+            try:
+                task = definition.load(**{which: getattr(request.model, which)})
+            except NotFoundError as e:  # the client's model lacks what the residual needs
+                raise InvalidArgumentError(f"model.{which}: {e}") from None
+        with self._lock:
+            if len(self._agents) >= self.max_agents:
+                raise ResourceExhaustedError(
+                    f"the server holds {len(self._agents)} agents, its maximum (--max-agents); "
+                    "close one first")
+        agent = Agent(task, planner=request.planner or None,
+                      settings=convert.settings_dict(request.settings), seed=request.seed,
+                      nthread=self._nthread)
+        with self._lock:
+            agent_id = f"{task.name}-{next(self._ids)}"
+            self._agents[agent_id] = agent
+        try:
+            key = self._on_change(agent_id, agent)
+        except Exception:
+            with self._lock:
+                self._agents.pop(agent_id, None)
+            agent.close()
+            raise
+        with self._lock:
+            closed = agent_id not in self._agents
+            if not closed:
+                self._stream_keys[agent_id] = key
+        if closed:
+            # Closed by another request while being announced: its CloseAgent may have run
+            # on_change(id, None) before this on_change finished, so withdraw it again.
+            self._on_change(agent_id, None)
+            raise FailedPreconditionError(
+                f"agent '{agent_id}' was closed while it was being created")
+        return convert.describe_agent(agent_id, agent, key)
+
+    @_rpc
+    def CloseAgent(self, request, context):
+        agent = self.agent(request.agent_id)
+        with self._lock:
+            if self._agents.pop(request.agent_id, None) is None:
+                raise NotFoundError("agent", request.agent_id, self._agents)
+            self._stream_keys.pop(request.agent_id, None)
+        self._on_change(request.agent_id, None)
+        agent.close()
+        return pb.CloseAgentResponse()
+
+    @_rpc
+    def ListAgents(self, request, context):
+        with self._lock:
+            items = list(self._agents.items())
+            keys = dict(self._stream_keys)
+        return pb.ListAgentsResponse(agents=[
+            pb.AgentInfo(agent_id=i, task_id=a.task.name, planner=a.planner.name,
+                         planning=a.planning, stream_key=keys.get(i, "")) for i, a in items])
+
+    @_rpc
+    def GetServerInfo(self, request, context):
+        return self._server_info
+
+    @_rpc
+    def ListTasks(self, request, context):
+        tasks = []
+        for name, definition in task_definitions().items():
+            spec = definition.load().spec
+            tasks.append(pb.TaskInfo(task_id=name, planner=planner_class(spec.agent.planner).name,
+                                     horizon=spec.agent.horizon,
+                                     cost_terms=list(spec.term_names)))
+        return pb.ListTasksResponse(tasks=tasks)
+
+    @_rpc
+    def ListPlanners(self, request, context):
+        return pb.ListPlannersResponse(planners=[
+            pb.PlannerInfo(name=cls.name, index=cls.index, settings=[
+                pb.SettingInfo(name=n, default=list(v), doc=doc)
+                for n, v, doc in documented(cls.settings_type, cls.prefix)])
+            for cls in PLANNERS.values()])
+
+    # -- state, actions, planning ---------------------------------------------------------------
+
+    @_rpc
+    def GetState(self, request, context):
+        return pb.GetStateResponse(state=messages.state_message(self.agent(request.agent_id).state))
+
+    @_rpc
+    def SetState(self, request, context):
+        agent = self.agent(request.agent_id)
+        state = agent.set_state(**messages.state_fields(request.state))
+        return pb.SetStateResponse(state=messages.state_message(state))
+
+    @_rpc
+    def GetAction(self, request, context):
+        agent = self.agent(request.agent_id)
+        action = agent.get_action(
+            time=request.time if request.HasField("time") else None,
+            averaging_duration=request.averaging_duration,
+            nominal_action=request.nominal_action,
+            use_previous_policy=request.use_previous_policy,
+        )
+        return pb.GetActionResponse(action=action.tolist())
+
+    @_rpc
+    def PlannerStep(self, request, context):
+        agent = self.agent(request.agent_id)
+        if agent.planning:
+            raise FailedPreconditionError(
+                f"agent '{request.agent_id}' is planning in the background; StopPlanning first")
+        if request.deadline_seconds < 0 or not np.isfinite(request.deadline_seconds):
+            raise InvalidArgumentError(
+                f"deadline_seconds: must be finite and >= 0, got {request.deadline_seconds}")
+        if request.deadline_seconds > 0:
+            end = time.perf_counter() + request.deadline_seconds
+            agent.planner_step()
+            while time.perf_counter() < end and context.is_active():
+                agent.planner_step()
+        else:
+            agent.planner_step(max(1, request.iterations))
+        return pb.PlannerStepResponse(stats=messages.stats_message(agent.stats))
+
+    @_rpc
+    def Step(self, request, context):
+        agent = self.agent(request.agent_id)
+        for _ in range(max(1, request.steps)):
+            state = agent.step(use_previous_policy=request.use_previous_policy)
+        return pb.StepResponse(state=messages.state_message(state))
+
+    @_rpc
+    def Reset(self, request, context):
+        agent = self.agent(request.agent_id)
+        agent.reset()
+        return pb.ResetResponse(state=messages.state_message(agent.state))
+
+    # -- cost configuration ---------------------------------------------------------------------
+
+    @_rpc
+    def SetTaskParameters(self, request, context):
+        agent = self.agent(request.agent_id)
+        agent.set_task_parameters(
+            {n: convert.parameter_value(n, v) for n, v in request.parameters.items()})
+        return pb.SetTaskParametersResponse()
+
+    @_rpc
+    def GetTaskParameters(self, request, context):
+        agent = self.agent(request.agent_id)
+        return pb.GetTaskParametersResponse(parameters={
+            n: messages.parameter_message(v) for n, v in agent.task_parameters().items()})
+
+    @_rpc
+    def SetCostWeights(self, request, context):
+        agent = self.agent(request.agent_id)
+        agent.set_cost_weights(dict(request.cost_weights), request.reset_to_defaults)
+        return pb.SetCostWeightsResponse()
+
+    @_rpc
+    def GetResiduals(self, request, context):
+        agent = self.agent(request.agent_id)
+        return pb.GetResidualsResponse(values={
+            n: pb.Residual(values=v.tolist()) for n, v in agent.residuals().items()})
+
+    @_rpc
+    def GetCostValuesAndWeights(self, request, context):
+        agent = self.agent(request.agent_id)
+        values, weights = agent.cost_term_values(), agent.cost_weights
+        return pb.GetCostValuesAndWeightsResponse(
+            values_weights={n: pb.ValueAndWeight(value=v, weight=weights[n])
+                            for n, v in values.items()},
+            total=sum(weights[n] * v for n, v in values.items()))
+
+    @_rpc
+    def SetMode(self, request, context):
+        self.agent(request.agent_id).set_mode(request.mode)
+        return pb.SetModeResponse()
+
+    @_rpc
+    def GetMode(self, request, context):
+        return pb.GetModeResponse(mode=self.agent(request.agent_id).mode)
+
+    @_rpc
+    def GetAllModes(self, request, context):
+        return pb.GetAllModesResponse(mode_names=list(self.agent(request.agent_id).modes))
+
+    @_rpc
+    def GetBestTrajectory(self, request, context):
+        return convert.trajectory_message(self.agent(request.agent_id).best_trajectory())
+
+    @_rpc
+    def Update(self, request, context):
+        agent = self.agent(request.agent_id)
+        state = agent.update(
+            state=messages.state_fields(request.state),
+            cost_weights=dict(request.cost_weights),
+            parameters={n: convert.parameter_value(n, v) for n, v in request.parameters.items()},
+            mode=request.mode if request.HasField("mode") else None,
+            mocap={n: (list(p.pos), list(p.quat)) for n, p in request.mocap.items()},
+        )
+        return pb.UpdateResponse(state=messages.state_message(state))
+
+    # -- planner control ------------------------------------------------------------------------
+
+    @_rpc
+    def SetPlanner(self, request, context):
+        self.agent(request.agent_id).set_planner(request.planner,
+                                                 convert.settings_dict(request.settings))
+        return pb.SetPlannerResponse()
+
+    @_rpc
+    def GetPlannerSettings(self, request, context):
+        agent = self.agent(request.agent_id)
+        return pb.GetPlannerSettingsResponse(
+            planner=agent.planner.name, settings=messages.settings_message(agent.planner_settings()),
+            horizon_steps=agent.settings.horizon_steps)
+
+    @_rpc
+    def StartPlanning(self, request, context):
+        self.agent(request.agent_id).start_planning()
+        return pb.StartPlanningResponse()
+
+    @_rpc
+    def StopPlanning(self, request, context):
+        self.agent(request.agent_id).stop_planning()
+        return pb.StopPlanningResponse()
+
+    @_rpc
+    def GetPlannerStats(self, request, context):
+        agent = self.agent(request.agent_id)
+        return pb.GetPlannerStatsResponse(
+            stats=messages.stats_message(agent.stats, agent.iterations_per_second))

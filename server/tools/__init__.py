@@ -1,0 +1,1 @@
+"""The ``recede`` command and what it runs: the demo, the task benchmark and the task checks."""

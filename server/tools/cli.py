@@ -1,0 +1,401 @@
+"""The ``recede`` command line: list tasks and run closed-loop demos."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from recede.server.engine.errors import RecedeError
+from recede.server.engine.spec import TaskSpecError
+
+
+def _parse_set(items: Sequence[str]) -> dict[str, list[float]]:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"recede: --set takes NAME=VALUE[,VALUE], got '{item}'")
+        try:
+            out[name.strip()] = [float(v) for v in value.split(",")]
+        except ValueError:
+            raise SystemExit(f"recede: --set {name}: values must be numbers, got '{value}'") from None
+    return out
+
+
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    from recede.server.engine.planners import planner_class
+    from recede.server.engine.registry import task_definitions
+
+    if args.check:
+        return _check_tasks(args)
+    rows = []
+    for name, definition in task_definitions().items():
+        task = definition.load()
+        agent = task.spec.agent
+        planner = planner_class(agent.planner).name
+        terms = ", ".join(f"{t.name}[{t.dim}]" for t in task.spec.terms)
+        if args.verbose:
+            terms += f"  ({definition.source}: {definition.xml_path})"
+        rows.append((name, planner, f"{agent.horizon:g} s", terms))
+    width = max(len(r[0]) for r in rows)
+    print(f"{'task':<{width}}  {'planner':<9} {'horizon':<8} terms")
+    for name, planner, horizon, terms in rows:
+        print(f"{name:<{width}}  {planner:<9} {horizon:<8} {terms}")
+    return 0
+
+
+def _check_tasks(args: argparse.Namespace) -> int:
+    from recede.server.tools.conformance import ConformanceError, check_task
+    from recede.server.engine.registry import task_definitions
+
+    names = args.names or sorted(task_definitions())
+    failed = 0
+    for name in names:
+        try:
+            report = check_task(name)
+        except (ConformanceError, RecedeError, TaskSpecError) as e:
+            print(f"FAIL {name}: {e}")
+            failed += 1
+            continue
+        print(f"ok   {name}: {report.planner}, {report.terms} terms, one iteration "
+              f"{1e3 * report.iteration_seconds:.1f} ms")
+    return 1 if failed else 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from recede.server.engine.agent import Agent
+    from recede.server.tools.demo import ProgressBar, run_closed_loop
+
+    if args.server:
+        return _demo_remote(args)
+    remote_only = [flag for flag, given in (
+        ("--zenoh", args.zenoh is not None), ("--zenoh-config", bool(args.zenoh_config)),
+        ("--background", args.background), ("--realtime", args.realtime)) if given]
+    if remote_only:
+        # A local demo is synchronous (see the README): these would be silently ignored.
+        verb = "needs" if len(remote_only) == 1 else "need"
+        print(f"recede: {' and '.join(remote_only)} {verb} --server ADDRESS", file=sys.stderr)
+        return 2
+    agent = Agent(args.task, planner=args.planner, settings=_parse_set(args.set), seed=args.seed)
+    with agent:
+        duration = args.duration if args.duration is not None else agent.task.demo_duration
+        substeps = max(1, round(agent.settings.timestep / agent.model.opt.timestep))
+        print(
+            f"recede demo: {agent.task.name} with {agent.planner.name} for {duration:g} s; "
+            f"{args.iterations} planner iteration(s) every {substeps} physics step(s) "
+            f"({substeps * agent.model.opt.timestep:g} s)",
+            file=sys.stderr,
+        )
+        result = run_closed_loop(
+            agent, duration, args.iterations, progress=ProgressBar(label=f"{agent.task.name} ")
+        )
+    return _report(args, result)
+
+
+def _demo_remote(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from recede.client import Agent as RemoteAgent
+    from recede.client import AgentError
+    from recede.client.loop import RemotePlant
+    from recede.server.tools.demo import ProgressBar, run_closed_loop
+    from recede.server.engine.registry import load_task
+
+    task = load_task(args.task)
+    try:
+        client = RemoteAgent(task.name, server_address=args.server, planner=args.planner,
+                             settings=_parse_set(args.set), seed=args.seed)
+    except AgentError as e:
+        print(f"recede: {e}", file=sys.stderr)
+        return 2
+    with client:
+        streams = None
+        if args.zenoh is not None or args.zenoh_config:
+            from recede.client.bridge import ZenohPlant
+
+            streams = client.open_streams(connect=args.zenoh or None, config_file=args.zenoh_config)
+            try:
+                plant = ZenohPlant(client, task, streams, realtime=args.realtime)
+            except BaseException:
+                streams.close()
+                raise
+        else:
+            plant = RemotePlant(client, task, background=args.background, realtime=args.realtime)
+        try:
+            duration = args.duration if args.duration is not None else task.demo_duration
+            mode = "background planning" if args.background else (
+                f"{args.iterations} planner iteration(s) per control step")
+            if streams is not None:
+                mode = f"background planning, states and actions over Zenoh ({plant.streams.server})"
+            print(f"recede demo: {task.name} on {args.server} ({plant.planner.name}, {mode}) "
+                  f"for {duration:g} s", file=sys.stderr)
+            result = run_closed_loop(plant, duration, args.iterations,
+                                     progress=ProgressBar(label=f"{task.name} "))
+        finally:
+            plant.close()
+            if streams is not None:
+                streams.close()
+        if streams is not None and plant.round_trips:
+            trips = np.asarray(plant.round_trips) * 1e3
+            print(f"zenoh state-in to action-out: p50 {np.percentile(trips, 50):.2f} ms, "
+                  f"p99 {np.percentile(trips, 99):.2f} ms over {len(trips)} steps",
+                  file=sys.stderr)
+    return _report(args, result)
+
+
+def _report(args: argparse.Namespace, result) -> int:
+    from recede.server.tools.demo import format_report, plot
+
+    print(format_report(result))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result.to_json(), f, indent=2)
+            f.write("\n")
+    if args.plot:
+        plot(result, args.plot)
+    return 0 if result.success is None or result.success.success else 1
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from recede.server.tools.serve import serve
+    from recede.protocol.zenoh_config import free_loopback_port, load_config, loopback_config
+
+    if args.workers < 1 or args.max_agents < 1:
+        print("recede: --workers and --max-agents must be >= 1", file=sys.stderr)
+        return 2
+    if args.no_zenoh and args.zenoh_config:
+        print("recede: --no-zenoh and --zenoh-config exclude each other", file=sys.stderr)
+        return 2
+    if not 0 <= args.zenoh_port <= 65535:
+        print(f"recede: --zenoh-port must be in 0..65535, got {args.zenoh_port}", file=sys.stderr)
+        return 2
+    config = None
+    if args.zenoh_config:
+        config = load_config(args.zenoh_config)
+    elif not args.no_zenoh:
+        port = args.zenoh_port or free_loopback_port()
+        config = loopback_config(listen=[f"tcp/127.0.0.1:{port}"])
+    return serve(args.host, args.port, args.workers, args.max_agents, zenoh_config=config,
+                 server_id=args.server_id)
+
+
+def _cmd_health(args: argparse.Namespace) -> int:
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    with grpc.insecure_channel(args.address) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        try:
+            reply = stub.Check(health_pb2.HealthCheckRequest(service=args.service),
+                               timeout=args.timeout)
+        except grpc.RpcError as e:
+            print(f"recede health: {args.address}: {e.code().name}: {e.details()}",
+                  file=sys.stderr)
+            return 2
+    status = health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
+    print(f"{args.address} {args.service or '(server)'}: {status}")
+    return 0 if reply.status == health_pb2.HealthCheckResponse.SERVING else 1
+
+
+def _cmd_bench_tasks(args: argparse.Namespace) -> int:
+    from recede.server.tools.bench import main as bench
+
+    if args.iterations < 1:
+        print("recede: --iterations must be >= 1", file=sys.stderr)
+        return 2
+    return bench(args)
+
+
+def _cmd_watch(args: argparse.Namespace) -> int:
+    from recede.client.watch import watch
+
+    return watch(args)
+
+
+def _task_paths(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tasks", action="append", default=[], metavar="PATH",
+                   help="also load the user's tasks from PATH: a task folder (task.xml + "
+                   "residual.py), a folder of them, a .py file or a module name (repeatable); "
+                   "installed plugins (entry points 'recede.tasks') load by themselves")
+
+
+def _add_tasks(sub: argparse._SubParsersAction) -> None:
+    """``recede tasks``: list (or check) the registered tasks."""
+    p = sub.add_parser("tasks", help="list the registered tasks", description="List the tasks: "
+                       "name, default planner, horizon and cost terms.")
+    _task_paths(p)
+    p.add_argument("--verbose", "-v", action="store_true", help="also say where each comes from")
+    p.add_argument("--check", action="store_true",
+                   help="run the conformance checks (home keyframe, names, residual shapes, "
+                   "costs, one iteration and one step); exit 1 if any task fails")
+    p.add_argument("names", nargs="*", metavar="TASK", help="with --check: only these tasks")
+    p.set_defaults(run=_cmd_tasks)
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    """``recede demo``: a task in closed loop, locally or against a server."""
+    p = sub.add_parser(
+        "demo",
+        help="run a task in closed loop and report cost and speed",
+        description="Run TASK in closed loop from its home state: plan, act, step the plant. "
+        "Each control step (one planning timestep) runs --iterations planner iterations, then "
+        "steps the plant with the new policy. Prints a report; exits 1 if the task's success "
+        "criterion fails.",
+    )
+    p.add_argument("task", help="task name (see 'recede tasks')")
+    _task_paths(p)
+    p.add_argument("--planner", help="planner name (default: the task's agent_planner)")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the task's)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--iterations", type=int, default=1,
+                   help="planner iterations per control step (default 1)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a setting, e.g. --set sampling_trajectories=32 (repeatable)")
+    p.add_argument("--json", metavar="FILE", help="also write the summary as JSON")
+    p.add_argument("--plot", metavar="FILE", help="also write a PNG of costs and controls")
+    p.add_argument("--server", metavar="ADDRESS",
+                   help="plan on a running 'recede serve' at HOST:PORT; the plant runs locally")
+    p.add_argument("--background", action="store_true",
+                   help="with --server: let the server plan continuously instead of per step")
+    p.add_argument("--realtime", action="store_true",
+                   help="with --server: pace the plant to wall-clock time")
+    p.add_argument("--zenoh", nargs="?", const="", default=None, metavar="ENDPOINT",
+                   help="with --server: exchange states and actions over Zenoh instead of gRPC "
+                   "(the server plans in the background); ENDPOINT defaults to the server's own")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="with --server: like --zenoh, with a Zenoh JSON5 config (e.g. client "
+                   "mode to a router)")
+    p.set_defaults(run=_cmd_demo)
+
+
+def _add_serve(sub: argparse._SubParsersAction) -> None:
+    """``recede serve``: the agent server, with its Zenoh streams."""
+    p = sub.add_parser(
+        "serve",
+        help="run the agent server (gRPC API, Zenoh streaming)",
+        description="Serve recede.v1.Agent (plus gRPC health and reflection) until SIGTERM or "
+        "SIGINT. Prints 'recede listening on HOST:PORT' once ready. Binds loopback unless told "
+        "otherwise.",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=50051, help="port (default 50051; 0 picks one)")
+    p.add_argument("--workers", type=int, default=8, help="RPC worker threads (default 8)")
+    p.add_argument("--max-agents", type=int, default=16, help="agents at once (default 16)")
+    _task_paths(p)
+    z = p.add_argument_group(
+        "streaming", "Every agent's state, action, plan, traces, costs and stats are published "
+        "over Eclipse Zenoh under recede/SERVER_ID/AGENT_ID/... (see proto/recede/v1/stream.proto)."
+        " By default an embedded peer listens on tcp/127.0.0.1:ZENOH_PORT only, with multicast "
+        "scouting and gossip off.")
+    z.add_argument("--zenoh-port", type=int, default=7447,
+                   help="loopback port of the default Zenoh peer (default 7447; 0 picks a free one)")
+    z.add_argument("--zenoh-config", metavar="FILE",
+                   help="a Zenoh JSON5 config instead of the loopback default (e.g. client mode "
+                   "to a router)")
+    z.add_argument("--no-zenoh", action="store_true", help="turn streaming off")
+    z.add_argument("--server-id", help="SERVER_ID in stream keys (default: the host name)")
+    p.set_defaults(run=_cmd_serve)
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    """``recede bench``: the benchmarks (``bench tasks``)."""
+    p = sub.add_parser("bench", help="benchmarks (see 'recede bench tasks --help')",
+                       description="Benchmarks of the installed recede.")
+    bench = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
+    q = bench.add_parser(
+        "tasks",
+        help="every task in closed loop at a fixed planning budget",
+        description="Run each task in closed loop from its home keyframe with its default "
+        "planner, a fixed number of planner iterations per control step, for a fixed sim "
+        "duration; report success, mean and final cost and the real-time factor. Writes a "
+        "section of BENCHMARKS.md and a JSON file. Exits 1 if a task fails its criterion.",
+    )
+    q.add_argument("--tasks", nargs="+", default=[], metavar="NAME_OR_PATH",
+                   help="tasks to run (default: all); a path loads the user's tasks from it")
+    q.add_argument("--duration", type=float, help="sim seconds per task (default: the task's)")
+    q.add_argument("--iterations", type=int, default=1,
+                   help="planner iterations per control step (default 1)")
+    q.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    q.add_argument("--output", default="BENCHMARKS.md",
+                   help="markdown file whose task section is replaced (default BENCHMARKS.md; "
+                   "'' to skip)")
+    q.add_argument("--json", default="benchmarks/results/tasks.json",
+                   help="JSON results (default benchmarks/results/tasks.json; '' to skip)")
+    q.set_defaults(run=_cmd_bench_tasks)
+
+
+def _add_health(sub: argparse._SubParsersAction) -> None:
+    """``recede health``: a server's gRPC health."""
+    p = sub.add_parser(
+        "health",
+        help="check a server's gRPC health (exit 0 when serving)",
+        description="Call grpc.health.v1.Health/Check on ADDRESS. Exit 0 when SERVING, 1 when "
+        "not, 2 when unreachable. Docker's HEALTHCHECK uses it.",
+    )
+    p.add_argument("address", nargs="?", default="127.0.0.1:50051",
+                   help="HOST:PORT (default 127.0.0.1:50051)")
+    p.add_argument("--service", default="",
+                   help="service to check: '' (the server), recede.v1.Agent, or "
+                   "recede.v1.Agent/AGENT_ID")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds (default 5)")
+    p.set_defaults(run=_cmd_health)
+
+
+def _add_watch(sub: argparse._SubParsersAction) -> None:
+    """``recede watch``: what agents stream over Zenoh."""
+    p = sub.add_parser(
+        "watch",
+        help="show what agents stream over Zenoh (rates, cost, plan horizon)",
+        description="Subscribe to recede/SERVER/AGENT/... and show, per agent and stream, the "
+        "message rate and the latest values; agents appear and disappear with their liveliness "
+        "tokens. Refreshes once a second until Ctrl-C (or --duration).",
+    )
+    p.add_argument("--connect", metavar="ENDPOINT", default="tcp/127.0.0.1:7447",
+                   help="Zenoh endpoint of the server or a router (default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config instead")
+    p.add_argument("--server", default="*", help="server id (default: every server)")
+    p.add_argument("--agent", default="*", help="agent id (default: every agent)")
+    p.add_argument("--key", action="append", default=[], metavar="STREAM",
+                   help="streams to show, e.g. --key plan --key stats (default: all)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--interval", type=float, default=1.0, help="refresh period (default 1 s)")
+    p.set_defaults(run=_cmd_watch)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``recede``."""
+    parser = argparse.ArgumentParser(
+        prog="recede", description="Receding-horizon control with MuJoCo: tasks, planners, demos, "
+        "the agent server and its streams."
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (_add_tasks, _add_demo, _add_serve, _add_bench, _add_health, _add_watch):
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``recede`` command."""
+    args = build_parser().parse_args(argv)
+    if getattr(args, "iterations", 1) < 1:
+        print("recede: --iterations must be >= 1", file=sys.stderr)
+        return 2
+    if getattr(args, "duration", None) is not None and not args.duration > 0:
+        print("recede: --duration must be > 0", file=sys.stderr)
+        return 2
+    try:
+        if getattr(args, "tasks", None) and args.command != "bench":
+            from recede.server.engine.registry import add_tasks
+
+            for path in args.tasks:
+                add_tasks(path)
+        return args.run(args)
+    except (RecedeError, TaskSpecError, RuntimeError) as e:
+        print(f"recede: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

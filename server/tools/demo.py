@@ -1,0 +1,267 @@
+"""Closed-loop runs: plan, act, step the plant, as a robot under receding-horizon control.
+
+How planning interleaves with the plant: the run is divided into control steps of one planning
+timestep (``agent_timestep``). At the start of each control step the planner runs a fixed number
+of iterations (``iterations``, default 1) from the current state; then the plant advances
+``round(agent_timestep / physics timestep)`` physics steps, each applying the freshly published
+policy at the current time (and running the task's transition). The run is synchronous: sim time
+does not advance while the planner thinks, so results do not depend on the machine's speed, and
+the real-time factor (sim time / wall time) says how fast the loop would have to run.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time as _time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from recede.server.engine.agent import Agent
+from recede.server.engine.task import ClosedLoopLog, Success
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """The outcome of a closed-loop run.
+
+    Attributes:
+        task: task name.
+        planner: planner name.
+        sim_time: simulated duration (s).
+        wall_time: wall-clock duration (s).
+        planning_time: wall time spent in planner iterations (s).
+        realtime_factor: ``sim_time / wall_time``.
+        iterations: planner iterations run.
+        iterations_per_step: iterations per control step.
+        control_timestep: length of a control step (s).
+        physics_steps_per_control: plant steps per control step.
+        term_names: cost-term names.
+        weights: ``(M,)`` term weights during the run.
+        actuator_names: the plant's actuator names (columns of ``log.ctrl``).
+        mean_term_cost: ``(M,)`` time-mean weighted cost of each term.
+        final_term_cost: ``(M,)`` weighted cost of each term at the end.
+        mean_cost: time-mean of the weighted stage cost.
+        final_cost: weighted stage cost at the end.
+        success: the task's verdict (None if it has no criterion).
+        log: the per-control-step record.
+    """
+
+    task: str
+    planner: str
+    sim_time: float
+    wall_time: float
+    planning_time: float
+    realtime_factor: float
+    iterations: int
+    iterations_per_step: int
+    control_timestep: float
+    physics_steps_per_control: int
+    term_names: tuple[str, ...]
+    weights: np.ndarray
+    actuator_names: tuple[str, ...]
+    mean_term_cost: np.ndarray
+    final_term_cost: np.ndarray
+    mean_cost: float
+    final_cost: float
+    success: Success | None
+    log: ClosedLoopLog = field(repr=False)
+
+    def to_json(self) -> dict:
+        """The summary as plain JSON types (no per-step log)."""
+        return {
+            "task": self.task,
+            "planner": self.planner,
+            "sim_time": self.sim_time,
+            "wall_time": self.wall_time,
+            "planning_time": self.planning_time,
+            "realtime_factor": self.realtime_factor,
+            "iterations": self.iterations,
+            "iterations_per_step": self.iterations_per_step,
+            "control_timestep": self.control_timestep,
+            "physics_steps_per_control": self.physics_steps_per_control,
+            "mean_cost": self.mean_cost,
+            "final_cost": self.final_cost,
+            "terms": {
+                name: {"mean": float(m), "final": float(f)}
+                for name, m, f in zip(self.term_names, self.mean_term_cost, self.final_term_cost)
+            },
+            "success": None if self.success is None else bool(self.success.success),
+            "success_reason": None if self.success is None else self.success.reason,
+        }
+
+
+def run_closed_loop(
+    agent: Agent,
+    duration: float,
+    iterations_per_step: int = 1,
+    progress: Callable[[float, float], None] | None = None,
+) -> DemoResult:
+    """Runs the agent's task in closed loop from its current state.
+
+    Args:
+        agent: the agent (its plant state is advanced), or a local plant under a remote agent
+            (:class:`recede.client.loop.RemotePlant`).
+        duration: simulated seconds.
+        iterations_per_step: planner iterations per control step.
+        progress: called as ``progress(fraction_done, current_cost)`` after each control step.
+
+    Returns:
+        The run's summary and log.
+    """
+    if not (math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be > 0 s, got {duration}")
+    if iterations_per_step < 1:
+        raise ValueError(f"iterations per step must be >= 1, got {iterations_per_step}")
+    model = agent.model
+    control_dt = agent.settings.timestep
+    substeps = max(1, round(control_dt / model.opt.timestep))
+    nsteps = max(1, math.ceil(duration / (substeps * model.opt.timestep) - 1e-9))
+    terms = agent.task.spec.terms
+    fields = [k for k in ClosedLoopLog.__dataclass_fields__ if k != "parameters"]
+    rows: dict[str, list] = {k: [] for k in fields}
+
+    def record() -> None:
+        s = agent.state
+        values = agent.cost_term_values()
+        row = [values[t.name] for t in terms]
+        rows["time"].append(s.time)
+        rows["qpos"].append(s.qpos)
+        rows["qvel"].append(s.qvel)
+        rows["ctrl"].append(agent.get_action())
+        rows["mocap_pos"].append(s.mocap_pos)
+        rows["mocap_quat"].append(s.mocap_quat)
+        rows["userdata"].append(s.userdata)
+        rows["term_values"].append(row)
+        rows["cost"].append(float(np.dot(agent.config.weights, row)))
+        rows["mode"].append(agent.config.params.mode_index)
+
+    start = _time.perf_counter()
+    planning = 0.0
+    for k in range(nsteps):
+        t0 = _time.perf_counter()
+        agent.planner_step(iterations_per_step)
+        planning += _time.perf_counter() - t0
+        record()
+        for _ in range(substeps):
+            agent.step()
+        if progress is not None:
+            progress((k + 1) / nsteps, rows["cost"][-1])
+    record()
+    wall = _time.perf_counter() - start
+
+    log = ClosedLoopLog(**{k: np.array(v) for k, v in rows.items()},
+                        parameters=dict(agent.config.params))
+    weights = agent.config.weights
+    weighted = log.term_values * weights
+    sim_time = float(log.time[-1] - log.time[0])
+    return DemoResult(
+        task=agent.task.name,
+        planner=agent.planner.name,
+        sim_time=sim_time,
+        wall_time=wall,
+        planning_time=planning,
+        realtime_factor=sim_time / wall if wall > 0 else math.inf,
+        iterations=nsteps * iterations_per_step,
+        iterations_per_step=iterations_per_step,
+        control_timestep=substeps * model.opt.timestep,
+        physics_steps_per_control=substeps,
+        term_names=tuple(t.name for t in terms),
+        weights=weights,
+        actuator_names=tuple(
+            mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, i) or f"u{i}"
+            for i in range(model.nu)
+        ),
+        mean_term_cost=weighted.mean(axis=0),
+        final_term_cost=weighted[-1],
+        mean_cost=float(log.cost.mean()),
+        final_cost=float(log.cost[-1]),
+        success=agent.task.success(log),
+        log=log,
+    )
+
+
+class ProgressBar:
+    """A one-line text progress bar on a terminal stream (silent when not a terminal)."""
+
+    def __init__(self, stream=None, width: int = 30, label: str = ""):
+        stream = sys.stderr if stream is None else stream  # the current stderr, not import's
+        self.stream, self.width, self.label = stream, width, label
+        self.enabled = hasattr(stream, "isatty") and stream.isatty()
+        self._last = -1
+
+    def __call__(self, fraction: float, cost: float) -> None:
+        if not self.enabled:
+            return
+        filled = int(fraction * self.width)
+        percent = int(100 * fraction)
+        if percent == self._last:
+            return
+        self._last = percent
+        bar = "#" * filled + "." * (self.width - filled)
+        self.stream.write(f"\r{self.label}[{bar}] {percent:3d}%  cost {cost:9.4f}")
+        if fraction >= 1.0:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def format_report(result: DemoResult) -> str:
+    """A person-readable table of a closed-loop run."""
+    lines = [
+        f"task {result.task}   planner {result.planner}",
+        f"interleaving: {result.iterations_per_step} planner iteration(s) per control step of "
+        f"{result.control_timestep:g} s ({result.physics_steps_per_control} physics steps)",
+        "",
+        f"  sim time          {result.sim_time:10.3f} s",
+        f"  wall time         {result.wall_time:10.3f} s  (planning {result.planning_time:.3f} s)",
+        f"  real-time factor  {result.realtime_factor:10.2f} x",
+        f"  iterations        {result.iterations:10d}",
+        "",
+        f"  {'term':<16}{'mean cost':>12}{'final cost':>12}",
+    ]
+    for name, mean, final in zip(result.term_names, result.mean_term_cost, result.final_term_cost):
+        lines.append(f"  {name:<16}{mean:12.4f}{final:12.4f}")
+    lines.append(f"  {'total':<16}{result.mean_cost:12.4f}{result.final_cost:12.4f}")
+    lines.append("")
+    if result.success is None:
+        lines.append("success: (the task defines no criterion)")
+    else:
+        verdict = "yes" if result.success.success else "NO"
+        lines.append(f"success: {verdict} - {result.success.reason}")
+    return "\n".join(lines)
+
+
+def plot(result: DemoResult, path: str) -> None:
+    """Writes a PNG of the weighted cost terms and the controls over time.
+
+    Raises:
+        RuntimeError: matplotlib is not installed (``pip install 'recede[plot]'``).
+    """
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise RuntimeError("--plot needs matplotlib: pip install 'recede[plot]'") from None
+    log = result.log
+    fig, (ax_cost, ax_ctrl) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
+    weighted = log.term_values * result.weights
+    for i, name in enumerate(result.term_names):
+        ax_cost.plot(log.time, weighted[:, i], label=name)
+    ax_cost.plot(log.time, log.cost, "k", lw=1.5, label="total")
+    ax_cost.set_ylabel("weighted cost")
+    ax_cost.set_yscale("symlog", linthresh=1e-3)
+    ax_cost.legend(loc="upper right", fontsize="small")
+    ax_cost.set_title(f"{result.task} - {result.planner}")
+    for j, name in enumerate(result.actuator_names):
+        ax_ctrl.plot(log.time, log.ctrl[:, j], label=name)
+    ax_ctrl.set_ylabel("control")
+    ax_ctrl.set_xlabel("time (s)")
+    ax_ctrl.legend(loc="upper right", fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

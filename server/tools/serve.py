@@ -1,0 +1,169 @@
+"""The agent server's lifecycle: build, bind, announce, serve, shut down gracefully.
+
+``create_server`` is separate from ``serve`` so tests (and embedders) can run a server on an
+ephemeral loopback port and stop it themselves. With a Zenoh config, every agent is also streamed
+(:mod:`recede.server.streaming.server`) from the moment it is created until it is closed.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+from concurrent import futures
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from recede.server.rpc.service import AgentService, _version
+from recede.v1 import agent_pb2, agent_pb2_grpc
+
+if TYPE_CHECKING:
+    from recede.server.streaming.server import StreamServer
+
+SERVICE_NAME = agent_pb2.DESCRIPTOR.services_by_name["Agent"].full_name
+# Models arrive inside CreateAgent: allow them up to this size (as MJPC's 40 MiB).
+MAX_MESSAGE_BYTES = 40 * 1024 * 1024
+
+
+@dataclass
+class Server:
+    """A running agent server.
+
+    Attributes:
+        grpc_server: the gRPC server.
+        port: the bound port.
+        service: the agent service (its agents).
+        health: the health service (overall, the Agent service, and one entry per agent).
+        streams: the Zenoh side (None when streaming is off).
+    """
+
+    grpc_server: grpc.Server
+    port: int
+    service: AgentService
+    health: health.HealthServicer
+    streams: StreamServer | None = None
+
+    def stop(self, grace: float | None = 1.0) -> None:
+        """Marks everything NOT_SERVING, stops accepting calls, closes the agents and Zenoh."""
+        self.health.enter_graceful_shutdown()
+        self.grpc_server.stop(grace).wait()
+        self.service.close()
+        if self.streams is not None:
+            self.streams.close()
+
+
+def create_server(host: str = "127.0.0.1", port: int = 0, workers: int = 8,
+                  max_agents: int = 16, nthread: int | None = None, zenoh_config=None,
+                  server_id: str | None = None) -> Server:
+    """Builds and starts a server bound to ``host:port`` (port 0 picks a free one).
+
+    Args:
+        zenoh_config: a ``zenoh.Config`` to stream agents with
+            (:mod:`recede.protocol.zenoh_config`); None: no streaming.
+        server_id: the ``<server>`` chunk of stream keys (default: the host name).
+
+    Raises:
+        RuntimeError: the address cannot be bound, or the Zenoh session cannot open.
+    """
+    streams = None
+    if zenoh_config is not None:
+        from recede.server.streaming.server import StreamServer
+        from recede.protocol.streams import default_server_id
+
+        try:
+            streams = StreamServer(zenoh_config, server_id or default_server_id())
+        except ValueError as e:
+            raise RuntimeError(str(e)) from None
+    try:
+        return _start(host, port, workers, max_agents, nthread, streams)
+    except BaseException:
+        if streams is not None:
+            streams.close()
+        raise
+
+
+def _start(host, port, workers, max_agents, nthread, streams) -> Server:
+    health_servicer = health.HealthServicer(
+        experimental_non_blocking=True,
+        experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=1))
+
+    def on_change(agent_id: str, agent) -> str:
+        key = ""
+        if streams is not None:
+            if agent is not None:
+                key = streams.attach(agent_id, agent)
+            else:
+                streams.detach(agent_id)
+        status = health_pb2.HealthCheckResponse.SERVING if agent is not None else (
+            health_pb2.HealthCheckResponse.SERVICE_UNKNOWN)
+        health_servicer.set(f"{SERVICE_NAME}/{agent_id}", status)
+        return key
+
+    info = agent_pb2.GetServerInfoResponse(version=_version())
+    if streams is not None:
+        settings = streams.info.settings
+        info = agent_pb2.GetServerInfoResponse(
+            version=info.version, server_id=streams.server_id, streaming=True,
+            zenoh_listen=settings.listen, zenoh_connect=settings.connect,
+            zenoh_mode=settings.mode)
+    service = AgentService(max_agents=max_agents, nthread=nthread, on_change=on_change,
+                           server_info=info)
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="recede-rpc"),
+        options=[("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+                 ("grpc.max_send_message_length", MAX_MESSAGE_BYTES)],
+    )
+    agent_pb2_grpc.add_AgentServicer_to_server(service, server)
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+    bound = server.add_insecure_port(f"{host}:{port}")
+    if bound == 0:
+        raise RuntimeError(f"cannot bind {host}:{port}")
+    server.start()
+    for name in ("", SERVICE_NAME):
+        health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    return Server(server, bound, service, health_servicer, streams)
+
+
+def serve(host: str, port: int, workers: int, max_agents: int, zenoh_config=None,
+          server_id: str | None = None) -> int:
+    """Runs a server until SIGTERM or SIGINT.
+
+    Prints ``recede zenoh: ...`` (when streaming) and then ``recede listening on HOST:PORT``
+    once ready.
+    """
+    logging.basicConfig(level=logging.INFO, format="recede: %(levelname)s: %(message)s")
+    if zenoh_config is not None:
+        import zenoh
+
+        zenoh.init_log_from_env_or("error")  # RUST_LOG overrides
+    server = create_server(host, port, workers, max_agents, zenoh_config=zenoh_config,
+                           server_id=server_id)
+    if server.streams is not None:
+        settings = server.streams.info.settings
+        where = []
+        if settings.listen:
+            where.append("listening on " + ", ".join(settings.listen))
+        if settings.connect:
+            where.append("connecting to " + ", ".join(settings.connect))
+        print(f"recede zenoh: {settings.mode}, {'; '.join(where) or 'no endpoints'}; "
+              f"keys recede/{server.streams.server_id}/<agent>/...", flush=True)
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
+    shown = f"[{host}]" if ":" in host else host
+    print(f"recede listening on {shown}:{server.port}", flush=True)
+    stop.wait()
+    print("recede: shutting down", file=sys.stderr, flush=True)
+    server.stop(grace=2.0)
+    return 0
