@@ -325,7 +325,7 @@ def test_background_planning(agent):
 def test_background_rate_counts_the_last_second(agent, monkeypatch):
     # The rate is the number of iterations that ended within 1 s of now: checked on a fake clock
     # (a wall-clock check would depend on the machine's speed and load).
-    from recede.server.engine import agent as agent_module
+    from recede.server.engine import background as agent_module
 
     background = _plan_in_background(agent, 1)
     now = 1000.0
@@ -817,7 +817,7 @@ class _Fake:
 def test_background_thread_rate_and_error(agent, monkeypatch):
     # The rate read on the planning thread after an iteration, the thread's name and kind, and
     # the error that ends it; on a frozen clock, so no wall-clock window is involved.
-    from recede.server.engine import agent as agent_module
+    from recede.server.engine import background as agent_module
 
     monkeypatch.setattr(agent_module, "time", _Fake)
     seen, started = [], threading.Event()
@@ -847,7 +847,7 @@ def test_background_failure_is_logged_and_ends_planning(agent, monkeypatch, capl
     # Iterations in one frozen instant (any number of them all count: nothing within the last
     # second is dropped), then one that raises: the thread ends, says why in the log, keeps the
     # error, and the agent no longer reports that it plans.
-    from recede.server.engine import agent as agent_module
+    from recede.server.engine import background as agent_module
 
     monkeypatch.setattr(agent_module, "time", _Fake)
     calls, failure = [0], RuntimeError("planner failed")

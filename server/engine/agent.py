@@ -18,93 +18,41 @@ an iteration runs.
 
 Listeners (:class:`AgentListener`, e.g. the Zenoh publisher) hear of every state change and every
 planner iteration, in order, on the thread that caused it.
+
+The agent composes smaller parts: :mod:`~recede.server.engine.planning` builds the planning model
+and planner, :mod:`~recede.server.engine.background` runs background planning,
+:mod:`~recede.server.engine.listeners` holds the listeners, and
+:func:`~recede.server.engine.state.check_state_fields` validates incoming states.
 """
 
 from __future__ import annotations
 
-import collections
-import copy
-import logging
 import math
 import numbers
 import threading
-import time
 from collections.abc import Mapping, Sequence
-from typing import Protocol
 
 import mujoco
 import numpy as np
 
+from recede.server.engine.background import BACKGROUND_RESERVED_CPUS, BackgroundPlanner
 from recede.server.engine.cost import term_values
-from recede.server.engine.errors import InvalidArgumentError, NotFoundError
+from recede.server.engine.errors import InvalidArgumentError
+from recede.server.engine.listeners import AgentListener, Listeners
 from recede.server.engine.parameters import CostConfig
-from recede.server.engine.planners import (
-    IterationStats,
-    Planner,
-    PlanningProblem,
-    Trajectory,
-    planner_class,
-    settings_by_prefix,
-    planner_settings,
-)
+from recede.server.engine.planners import IterationStats, Planner, Trajectory
+from recede.server.engine.planning import build_planning
 from recede.server.engine.registry import load_task
-from recede.server.engine.rollout import RolloutEngine
-from recede.server.engine.settings import AgentSettings, SettingsError, parse_settings, to_numerics
+from recede.server.engine.settings import AgentSettings, to_numerics
 from recede.server.engine.spec import SelectionParameter
-from recede.server.engine.state import State
+from recede.server.engine.state import State, check_mocap_poses, check_state_fields
 from recede.server.engine.task import Rollout, Task
 
-log = logging.getLogger("recede.server")
+__all__ = ["Agent", "AgentListener"]
 
 HOME_KEYFRAME = "home"
-# CPUs background planning leaves to request handling (see start_planning).
-BACKGROUND_RESERVED_CPUS = 1
 # Upper bound on physics steps one averaged GetAction may simulate.
 _MAX_AVERAGING_STEPS = 100_000
-
-
-def _normalise_settings(
-    settings: Mapping[str, float | Sequence[float]] | None,
-) -> dict[str, tuple[float, ...]]:
-    out = {}
-    for name, value in (settings or {}).items():
-        values = tuple(float(v) for v in np.atleast_1d(np.asarray(value, dtype=float)))
-        out[name] = values
-    return out
-
-
-def _array(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
-    """Validates a state field: exactly ``prod(shape)`` finite numbers (flat or shaped)."""
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InvalidArgumentError(f"{name}: expected numbers, got {type(value).__name__}") from None
-    size = int(np.prod(shape))
-    if a.size != size or (a.ndim > 1 and a.shape != shape):
-        raise InvalidArgumentError(
-            f"{name}: expected {size} values (shape {shape}), got shape {a.shape}"
-        )
-    bad = np.flatnonzero(~np.isfinite(a.ravel()))
-    if bad.size:
-        raise InvalidArgumentError(
-            f"{name}: values must be finite, got {a.ravel()[bad[0]]} at index {bad[0]}"
-        )
-    return a.reshape(shape)
-
-
-class AgentListener(Protocol):
-    """Hears of an agent's state changes and planner iterations (e.g. to stream them).
-
-    Both calls run on the thread that caused the event while the agent holds the matching lock,
-    so they arrive in order and see a consistent agent; they must return quickly and must not
-    change the agent. An exception is logged and does not reach the agent's caller.
-    """
-
-    def on_state(self, agent: Agent, state: State, sequence: int) -> None:
-        """After ``state`` became the agent's state (``sequence`` counts state changes)."""
-
-    def on_iteration(self, agent: Agent, stats: IterationStats) -> None:
-        """After a planner iteration published its policy (candidate traces are still valid)."""
 
 
 class Agent:
@@ -143,8 +91,8 @@ class Agent:
         self._lock = threading.RLock()  # plant data, state and config
         self._plan_lock = threading.Lock()  # planner iterations
         self._stats: IterationStats | None = None
-        self._background: _BackgroundPlanner | None = None
-        self._listeners: tuple[AgentListener, ...] = ()
+        self._background: BackgroundPlanner | None = None
+        self._listeners = Listeners()
         self._sequence = 0  # state changes so far
         self.planner: Planner | None = None
         self._build_planner(planner, settings, planner_seed)
@@ -152,57 +100,12 @@ class Agent:
         self.reset()
 
     def _build_planner(self, planner, settings, seed: np.random.SeedSequence) -> None:
-        """Parses settings and builds the planning model and planner (holding no lock)."""
-        spec = self.task.spec
-        overrides = _normalise_settings(settings)
-        prefixes = ("agent_", "task_risk") + tuple(p + "_" for p in settings_by_prefix())
-        for name in overrides:
-            if not name.startswith(prefixes):
-                raise InvalidArgumentError(
-                    f"unknown setting '{name}': overrides take agent_*, task_risk or a planner's "
-                    f"settings ({', '.join(p + '_*' for p in settings_by_prefix())})"
-                )
-        try:
-            agent_settings = parse_settings(AgentSettings, "agent", overrides, base=spec.agent)
-            cls = planner_class(planner if planner is not None else agent_settings.planner)
-            planner_config = planner_settings(cls, spec.planner_numerics, overrides)
-        except SettingsError as e:
-            raise InvalidArgumentError(str(e)) from None
-        defaults = CostConfig.defaults(spec)
-        if "task_risk" in overrides:
-            risk = overrides["task_risk"]
-            if len(risk) != 1 or not math.isfinite(risk[0]):
-                raise InvalidArgumentError(f"setting 'task_risk' takes one finite value, got {risk}")
-            defaults = CostConfig(defaults.weights, risk[0], defaults.params)
-
-        planning_model = copy.deepcopy(self.model)
-        planning_model.opt.timestep = agent_settings.timestep
-        if agent_settings.integrator >= 0:
-            planning_model.opt.integrator = agent_settings.integrator
-        if agent_settings.differentiable == 1 or (
-            agent_settings.differentiable == -1 and cls.differentiable
-        ):
-            # Smoother contact impedance makes finite-difference derivatives informative (MJPC's
-            # MakeDifferentiable); only the planning copy changes, never the plant.
-            for field in ("geom_solimp", "jnt_solimp", "pair_solimp"):
-                getattr(planning_model, field)[:, 0] = 0.0
-        problem = PlanningProblem(
-            task=self.task,
-            model=planning_model,
-            engine=RolloutEngine(planning_model, self._nthread),
-            horizon_steps=agent_settings.horizon_steps,
-            ctrl_lower=self.model.actuator_ctrlrange[:, 0].copy(),
-            ctrl_upper=self.model.actuator_ctrlrange[:, 1].copy(),
-        )
-        try:
-            new_planner = cls(problem, planner_config, np.random.default_rng(seed))
-        except Exception:
-            problem.engine.close()
-            raise
-        old, self.planner = self.planner, new_planner
-        self.settings: AgentSettings = agent_settings
-        self.planning_model = planning_model
-        self._defaults = defaults
+        """Builds the planning model and planner, then swaps them in (holding no lock)."""
+        built = build_planning(self.task, planner, settings, seed, self._nthread)
+        old, self.planner = self.planner, built.planner
+        self.settings: AgentSettings = built.settings
+        self.planning_model = built.model
+        self._defaults = built.defaults
         if old is not None:
             old.close()
 
@@ -237,12 +140,12 @@ class Agent:
     def add_listener(self, listener: AgentListener) -> None:
         """Adds a listener of state changes and planner iterations."""
         with self._plan_lock, self._lock:
-            self._listeners = self._listeners + (listener,)
+            self._listeners.add(listener)
 
     def remove_listener(self, listener: AgentListener) -> None:
         """Removes a listener (no error if absent); no call to it starts after this returns."""
         with self._plan_lock, self._lock:
-            self._listeners = tuple(x for x in self._listeners if x is not listener)
+            self._listeners.remove(listener)
 
     @property
     def sequence(self) -> int:
@@ -254,20 +157,13 @@ class Agent:
         """The latest state and its :attr:`sequence`, read together."""
         return self._versioned
 
-    def _notify(self, method: str, *args: object) -> None:
-        for listener in self._listeners:
-            try:
-                getattr(listener, method)(self, *args)
-            except Exception:  # a listener's bug must not break planning or requests
-                log.exception("agent listener %s.%s failed", type(listener).__name__, method)
-
     def _state_changed(self, state: State) -> State:
         """Records a new state snapshot and tells the listeners (holding the state lock)."""
         self._state = state
         self._sequence += 1
         self._versioned = (state, self._sequence)
         if self._listeners:
-            self._notify("on_state", state, self._sequence)
+            self._listeners.notify(self, "on_state", state, self._sequence)
         return state
 
     # -- background planning ---------------------------------------------------------------------
@@ -290,7 +186,7 @@ class Agent:
             self.stop_planning()  # an iteration failed: start over
         if self._background is None:
             self.planner.problem.engine.reserve_cpus(BACKGROUND_RESERVED_CPUS)
-            self._background = _BackgroundPlanner(self)
+            self._background = BackgroundPlanner(self.planner_step)
 
     def stop_planning(self) -> None:
         """Stops background planning and waits for the running iteration (idempotent)."""
@@ -364,37 +260,11 @@ class Agent:
             InvalidArgumentError: naming the field, the expected and the received size, or a
                 non-finite value.
         """
-        checked = self._check_state(time, qpos, qvel, act, mocap_pos, mocap_quat, userdata)
+        checked = check_state_fields(self.model, time, qpos, qvel, act, mocap_pos, mocap_quat,
+                                     userdata)
         with self._lock:
             self._write_state(checked)
             return self._finish_state_change()
-
-    def _check_state(self, time, qpos, qvel, act, mocap_pos, mocap_quat, userdata) -> dict:
-        """Validates state fields; returns those given, shaped (mocap quaternions normalised)."""
-        m = self.model
-        checked: dict = {}
-        for name, value, shape in (
-            ("qpos", qpos, (m.nq,)),
-            ("qvel", qvel, (m.nv,)),
-            ("act", act, (m.na,)),
-            ("mocap_pos", mocap_pos, (m.nmocap, 3)),
-            ("mocap_quat", mocap_quat, (m.nmocap, 4)),
-            ("userdata", userdata, (m.nuserdata,)),
-        ):
-            if value is not None:
-                checked[name] = _array(name, value, shape)
-        if "mocap_quat" in checked:
-            q = checked["mocap_quat"]
-            norms = np.linalg.norm(q, axis=1)
-            if np.any(norms == 0.0):
-                raise InvalidArgumentError("mocap_quat: quaternions must be non-zero")
-            checked["mocap_quat"] = q / norms[:, None]
-        if time is not None:
-            time = float(time)
-            if not math.isfinite(time):
-                raise InvalidArgumentError(f"time: must be finite, got {time}")
-            checked["time"] = time
-        return checked
 
     def _write_state(self, checked: dict) -> None:
         d = self._data
@@ -433,27 +303,11 @@ class Agent:
             The new state.
         """
         state = dict(state or {})
-        checked = self._check_state(*(state.pop(k, None) for k in (
+        checked = check_state_fields(self.model, *(state.pop(k, None) for k in (
             "time", "qpos", "qvel", "act", "mocap_pos", "mocap_quat", "userdata")))
         if state:
             raise InvalidArgumentError(f"state: unknown field(s) {', '.join(state)}")
-        poses = []
-        mocap_ids = {
-            mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, b): int(i)
-            for b, i in enumerate(self.model.body_mocapid) if i >= 0
-        }
-        for body, (pos, quat) in (mocap or {}).items():
-            if body not in mocap_ids:
-                raise NotFoundError("mocap body", body, mocap_ids)
-            index = mocap_ids[body]
-            pos = None if pos is None or not len(pos) else _array(f"mocap['{body}'].pos", pos, (3,))
-            quat = None if quat is None or not len(quat) else _array(
-                f"mocap['{body}'].quat", quat, (4,))
-            if quat is not None:
-                if not np.linalg.norm(quat) > 0:
-                    raise InvalidArgumentError(f"mocap['{body}'].quat: must be non-zero")
-                quat = quat / np.linalg.norm(quat)
-            poses.append((index, pos, quat))
+        poses = check_mocap_poses(self.model, mocap)
         with self._lock:
             config = self._config
             if cost_weights:
@@ -498,7 +352,7 @@ class Agent:
                 stats = self.planner.optimize(self._state, self._config)
                 self._stats = stats
                 if self._listeners:
-                    self._notify("on_iteration", stats)
+                    self._listeners.notify(self, "on_iteration", stats)
             return stats
 
     @property
@@ -673,46 +527,3 @@ class Agent:
             self._config = self._config.with_mode(self.task.spec, mode)
 
 
-class _BackgroundPlanner:
-    """A thread that runs planner iterations back to back until stopped (or an iteration fails).
-
-    ``rate()`` counts the iterations that ended within the last second. An iteration that raises
-    ends the thread: the error is logged and kept in ``error``, and the agent stops reporting
-    that it plans.
-    """
-
-    def __init__(self, agent: Agent):
-        self._agent = agent
-        self._stop = threading.Event()
-        self._times: collections.deque[float] = collections.deque()  # ends of recent iterations
-        self._times_lock = threading.Lock()
-        self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="recede-planner", daemon=True)
-        self._thread.start()
-
-    @property
-    def alive(self) -> bool:
-        """Whether the planning thread still runs."""
-        return self._thread.is_alive()
-
-    def _run(self) -> None:
-        try:
-            while not self._stop.is_set():
-                self._agent.planner_step()
-                now = time.perf_counter()
-                with self._times_lock:
-                    self._times.append(now)
-                    while now - self._times[0] > 1.0:
-                        self._times.popleft()
-        except BaseException as e:  # the server keeps running; the agent stops planning
-            log.exception("background planning stopped: an iteration failed")
-            self.error = e
-
-    def rate(self) -> float:
-        now = time.perf_counter()
-        with self._times_lock:
-            return float(sum(1 for t in self._times if now - t <= 1.0))
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join()

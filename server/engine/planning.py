@@ -1,0 +1,124 @@
+"""What an agent plans with: settings parsed, the planning model and the planner built.
+
+The plant keeps the task's model; planning uses a copy with ``agent_timestep``,
+``agent_integrator`` and (for derivative-based planners) smoothed contacts.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from recede.server.engine.errors import InvalidArgumentError
+from recede.server.engine.parameters import CostConfig
+from recede.server.engine.planners import (
+    Planner,
+    PlanningProblem,
+    planner_class,
+    planner_settings,
+    settings_by_prefix,
+)
+from recede.server.engine.rollout import RolloutEngine
+from recede.server.engine.settings import AgentSettings, SettingsError, parse_settings
+from recede.server.engine.task import Task
+
+
+@dataclass(frozen=True)
+class Planning:
+    """A planner and what it was built from.
+
+    Attributes:
+        planner: the planner (owns its rollout threads).
+        settings: the agent's settings (``agent_*``).
+        model: the planning model.
+        defaults: the cost snapshot the task's defaults and ``task_risk`` give.
+    """
+
+    planner: Planner
+    settings: AgentSettings
+    model: mujoco.MjModel
+    defaults: CostConfig
+
+
+def _normalise_settings(
+    settings: Mapping[str, float | Sequence[float]] | None,
+) -> dict[str, tuple[float, ...]]:
+    out = {}
+    for name, value in (settings or {}).items():
+        values = tuple(float(v) for v in np.atleast_1d(np.asarray(value, dtype=float)))
+        out[name] = values
+    return out
+
+
+def build_planning(
+    task: Task,
+    planner: str | int | None,
+    settings: Mapping[str, float | Sequence[float]] | None,
+    seed: np.random.SeedSequence,
+    nthread: int | None = None,
+) -> Planning:
+    """Parses the settings and builds the planning model and the planner.
+
+    Args:
+        task: the task.
+        planner: planner name or MJPC index; None for the task's ``agent_planner``.
+        settings: overrides by full numeric name.
+        seed: seeds the planner's generator.
+        nthread: rollout threads (None chooses by timing).
+
+    Raises:
+        NotFoundError: an unknown planner.
+        InvalidArgumentError: an unknown or invalid setting.
+    """
+    spec = task.spec
+    overrides = _normalise_settings(settings)
+    prefixes = ("agent_", "task_risk") + tuple(p + "_" for p in settings_by_prefix())
+    for name in overrides:
+        if not name.startswith(prefixes):
+            raise InvalidArgumentError(
+                f"unknown setting '{name}': overrides take agent_*, task_risk or a planner's "
+                f"settings ({', '.join(p + '_*' for p in settings_by_prefix())})"
+            )
+    try:
+        agent_settings = parse_settings(AgentSettings, "agent", overrides, base=spec.agent)
+        cls = planner_class(planner if planner is not None else agent_settings.planner)
+        planner_config = planner_settings(cls, spec.planner_numerics, overrides)
+    except SettingsError as e:
+        raise InvalidArgumentError(str(e)) from None
+    defaults = CostConfig.defaults(spec)
+    if "task_risk" in overrides:
+        risk = overrides["task_risk"]
+        if len(risk) != 1 or not math.isfinite(risk[0]):
+            raise InvalidArgumentError(f"setting 'task_risk' takes one finite value, got {risk}")
+        defaults = CostConfig(defaults.weights, risk[0], defaults.params)
+
+    planning_model = copy.deepcopy(task.model)
+    planning_model.opt.timestep = agent_settings.timestep
+    if agent_settings.integrator >= 0:
+        planning_model.opt.integrator = agent_settings.integrator
+    if agent_settings.differentiable == 1 or (
+        agent_settings.differentiable == -1 and cls.differentiable
+    ):
+        # Smoother contact impedance makes finite-difference derivatives informative (MJPC's
+        # MakeDifferentiable); only the planning copy changes, never the plant.
+        for field in ("geom_solimp", "jnt_solimp", "pair_solimp"):
+            getattr(planning_model, field)[:, 0] = 0.0
+    problem = PlanningProblem(
+        task=task,
+        model=planning_model,
+        engine=RolloutEngine(planning_model, nthread),
+        horizon_steps=agent_settings.horizon_steps,
+        ctrl_lower=task.model.actuator_ctrlrange[:, 0].copy(),
+        ctrl_upper=task.model.actuator_ctrlrange[:, 1].copy(),
+    )
+    try:
+        new_planner = cls(problem, planner_config, np.random.default_rng(seed))
+    except Exception:
+        problem.engine.close()
+        raise
+    return Planning(new_planner, agent_settings, planning_model, defaults)
