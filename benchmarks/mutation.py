@@ -14,11 +14,12 @@ minutes to an hour; run it before a release. Target: at least 90 % of the mutant
 every module.
 
 How it works. For each module, a staged copy of the repository goes to
-``build/mutation/<module>/`` (ignored by git; ``server/`` itself is never touched), with the
-server package at ``src/recede/server/`` so that mutmut's path-derived module names are the
-import names (``recede.server.engine.norms``). ``recede`` is a namespace package, so with
-``src/`` first on the path ``recede.server`` is imported from the staged, mutated copy while
-``recede.v1``, ``recede.client`` and ``recede.tasks`` still come from the editable install;
+``build/mutation/<module>/`` (ignored by git; the repository itself is never touched), with the
+server package at ``src/recede/server/`` and the shared protocol code at ``src/recede/protocol/``
+so that mutmut's path-derived module names are the import names (``recede.server.engine.norms``).
+``recede`` is a namespace package, so with ``src/`` first on the path ``recede.server`` and
+``recede.protocol`` are imported from the staged, mutated copy while ``recede.v1``,
+``recede.client`` and ``recede.tasks`` still come from the editable install;
 ``PYTHONPATH`` carries this to the subprocesses the tests start (``recede serve``, ...).
 mutmut (pinned in the ``mutation`` extra) rewrites every function of the module into a
 trampoline that dispatches to one mutant at a time, records which tests call which function,
@@ -68,27 +69,56 @@ END = "<!-- recede mutation: end -->"
 TARGET = 0.90
 MUTMUT_PIN = "mutmut==3.8.1"
 
-# The modules (paths under server/) and, for --tests focused, the test files exercising each.
+# The packages a stage holds mutable copies of: repository folder -> staged folder under src/.
+PACKAGES = {"server": "recede/server", "proto/recede/protocol": "recede/protocol"}
+
+# The modules (paths in the repository) and, for --tests focused, the test files exercising each.
 MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
-    "norms": ("engine/norms.py", ("test_norms", "test_cost", "test_spec")),
-    "cost": ("engine/cost.py", ("test_cost", "test_derivatives", "test_riccati", "test_gradient")),
-    "spline": ("engine/spline.py", ("test_spline", "test_ilqg", "test_planners")),
-    "rollout": ("engine/rollout.py", ("test_rollout", "test_derivatives", "test_planners")),
-    "derivatives": ("engine/derivatives.py", ("test_derivatives", "test_gradient", "test_ilqg")),
-    "riccati": ("engine/riccati.py", ("test_riccati", "test_ilqg")),
-    "planners.base": ("engine/planners/base.py", ("test_planners", "test_agent", "test_gradient",
-                                           "test_ilqg", "test_wire")),
-    "planners.sampling": ("engine/planners/sampling.py", ("test_planners", "test_agent")),
-    "planners.gradient": ("engine/planners/gradient.py", ("test_gradient", "test_planners")),
-    "planners.ilqg": ("engine/planners/ilqg.py", ("test_ilqg", "test_planners")),
-    "agent": ("engine/agent.py", ("test_agent", "test_planners", "test_wire", "test_service")),
-    "service": ("rpc/service.py", ("test_service", "test_client", "test_wire")),
-    "wire": ("rpc/convert.py", ("test_wire", "test_service", "test_client")),
+    "norms": ("server/engine/norms.py", ("test_norms", "test_cost", "test_spec")),
+    "cost": ("server/engine/cost.py",
+             ("test_cost", "test_derivatives", "test_riccati", "test_gradient")),
+    "spline": ("server/engine/spline.py", ("test_spline", "test_ilqg", "test_planners")),
+    "rollout": ("server/engine/rollout.py", ("test_rollout", "test_derivatives", "test_planners")),
+    "derivatives": ("server/engine/derivatives.py",
+                    ("test_derivatives", "test_gradient", "test_ilqg")),
+    "riccati": ("server/engine/riccati.py", ("test_riccati", "test_ilqg")),
+    "planners.base": ("server/engine/planners/base.py",
+                      ("test_planners", "test_agent", "test_gradient", "test_ilqg", "test_wire")),
+    "planners.sampling": ("server/engine/planners/sampling.py", ("test_planners", "test_agent")),
+    "planners.gradient": ("server/engine/planners/gradient.py", ("test_gradient", "test_planners")),
+    "planners.ilqg": ("server/engine/planners/ilqg.py", ("test_ilqg", "test_planners")),
+    "agent": ("server/engine/agent.py",
+              ("test_agent", "test_planners", "test_wire", "test_service")),
+    "planning": ("server/engine/planning.py", ("test_agent", "test_planners", "test_service")),
+    "background": ("server/engine/background.py", ("test_agent", "test_service")),
+    "state": ("server/engine/state.py", ("test_agent", "test_service", "test_rollout")),
+    "service": ("server/rpc/service.py", ("test_service", "test_client", "test_wire")),
+    "wire": ("server/rpc/convert.py", ("test_wire", "test_service", "test_client")),
     # test_stream reaches the adapter only through server subprocesses, where a mutant is seen
     # only with --per-mutant all (slow: every Zenoh test per mutant); the adapter's own tests run
     # it in process.
-    "stream": ("streaming/server.py", ("test_stream_adapter",)),
+    "stream": ("server/streaming/server.py", ("test_stream_adapter",)),
+    # What the client shares with the server (recede.protocol).
+    "protocol.policy": ("proto/recede/protocol/policy.py",
+                        ("test_spline", "test_ilqg", "test_planners")),
+    "protocol.messages": ("proto/recede/protocol/messages.py",
+                          ("test_wire", "test_service", "test_client")),
 }
+
+
+def _package(module: str) -> tuple[str, str]:
+    """``(repository folder, staged folder)`` of the package holding a module's file."""
+    file = MODULES[module][0]
+    for folder, staged in PACKAGES.items():
+        if file.startswith(folder + "/"):
+            return folder, staged
+    raise KeyError(f"{file} is in none of {', '.join(PACKAGES)}")
+
+
+def _staged_file(module: str) -> str:
+    """The module's file in its stage, relative to the stage (``src/recede/...``)."""
+    folder, staged = _package(module)
+    return f"src/{staged}/{MODULES[module][0].removeprefix(folder + '/')}"
 
 # Top-level entries of the repository that the staged copy leaves out.
 _SKIP_TOP = {".git", ".venv", "venv", ".venv-wheel", "build", "dist", "server", "mutants",
@@ -193,32 +223,31 @@ def stage(module: str, selection: list[str], pytest_args: list[str], keep: bool,
             shutil.copy2(entry, target)
         if entry.name not in ("tests",):
             also_copy.append(entry.name + ("/" if entry.is_dir() else ""))
-    source = path / "src" / "recede" / "server"
-    source_file = source / MODULES[module][0]
-    if fresh:
-        # With --keep the earlier copy stays, so mutmut sees which functions changed.
-        if source.exists():
-            shutil.rmtree(source)
-        shutil.copytree(ROOT / "server", source, ignore=_IGNORE)
-        source_file.write_text(desugar_decorators(source_file.read_text()))
-        # The module as mutated, for the survivors' line numbers (server/ may change meanwhile).
-        shutil.copy2(ROOT / "server" / MODULES[module][0], path / "original.py")
-    else:
-        for file in (ROOT / "server").rglob("*.py"):
-            rel = file.relative_to(ROOT / "server")
+    source_file = path / _staged_file(module)
+    for folder, staged in PACKAGES.items():
+        source = path / "src" / staged
+        if fresh:
+            # With --keep the earlier copy stays, so mutmut sees which functions changed.
+            if source.exists():
+                shutil.rmtree(source)
+            shutil.copytree(ROOT / folder, source, ignore=_IGNORE)
+            continue
+        for file in (ROOT / folder).rglob("*.py"):
+            target = source / file.relative_to(ROOT / folder)
             text = file.read_text()
-            if rel == Path(MODULES[module][0]):
-                (path / "original.py").write_text(text)
-                text = desugar_decorators(text)
-            target = source / rel
-            if not target.exists() or target.read_text() != text:
+            if target != source_file and (not target.exists() or target.read_text() != text):
                 target.parent.mkdir(parents=True, exist_ok=True)
                 target.write_text(text)
+    # The module as mutated, for the survivors' line numbers (the repository may change
+    # meanwhile), and its decorators desugared in the stage.
+    original = (ROOT / MODULES[module][0]).read_text()
+    (path / "original.py").write_text(original)
+    source_file.write_text(desugar_decorators(original))
     # mutmut's source folder must exist before Python first looks at it (PYTHONPATH).
     (path / "mutants" / "src").mkdir(parents=True, exist_ok=True)
-    rel_file = f"src/recede/server/{MODULES[module][0]}"
+    rel_file = _staged_file(module)
     config = {
-        "source_paths": ["src/recede/server"],
+        "source_paths": [f"src/{staged}" for staged in PACKAGES.values()],
         "only_mutate": [rel_file],
         "pytest_add_cli_args_test_selection": selection,
         "pytest_add_cli_args": ["-p", "no:cacheprovider", *pytest_args],
@@ -292,7 +321,7 @@ def _mutmut_driver(argv: list[str]) -> int:
 
 
 def _meta_path(path: Path, module: str) -> Path:
-    return path / "mutants" / "src" / "recede" / "server" / (MODULES[module][0] + ".meta")
+    return path / "mutants" / (_staged_file(module) + ".meta")
 
 
 def _counts(path: Path, module: str) -> dict[str, int]:
@@ -366,9 +395,9 @@ def run_mutmut(path: Path, module: str, max_children: int, untested: str = "all-
 # --- results -------------------------------------------------------------------------------------
 
 def _original(module: str) -> Path:
-    """The module's source as its stage mutated it (else as it is now in ``server/``)."""
+    """The module's source as its stage mutated it (else as it is now in the repository)."""
     staged = STAGE / module / "original.py"
-    return staged if staged.is_file() else ROOT / "server" / MODULES[module][0]
+    return staged if staged.is_file() else ROOT / MODULES[module][0]
 
 
 def _function_span(module: str, key: str) -> tuple[int, int, int] | None:
@@ -421,7 +450,7 @@ def _location(module: str, key: str, diff: str) -> tuple[str, str]:
     diff_lines = diff.splitlines()
     removed = [ln[1:] for ln in diff_lines if ln.startswith("-") and not ln.startswith("---")]
     added = [ln[1:] for ln in diff_lines if ln.startswith("+") and not ln.startswith("+++")]
-    rel = f"server/{MODULES[module][0]}"
+    rel = MODULES[module][0]
     lines = _original(module).read_text().splitlines()
     span = _function_span(module, key)
     number = None
@@ -529,7 +558,7 @@ def collect(path: Path, module: str, seconds: float, selection: list[str],
                              "segfault", "skipped", "not checked")}
     for code in codes.values():
         counts[status_of(code)] = counts.get(status_of(code), 0) + 1
-    rel = f"src/recede/server/{MODULES[module][0]}"
+    rel = _staged_file(module)
     survivors = []
     cwd = os.getcwd()
     os.chdir(path)
@@ -552,7 +581,7 @@ def collect(path: Path, module: str, seconds: float, selection: list[str],
     checked = len(codes) - counts["not checked"] - counts["skipped"]
     killed = counts["killed"] + counts["timeout"] + counts["segfault"]
     return {
-        "module": f"server/{MODULES[module][0]}",
+        "module": MODULES[module][0],
         "mutants": len(codes),
         "killed": counts["killed"],
         "survived": counts["survived"],
@@ -684,8 +713,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                              "stream and service, which the tests reach through server "
                              "subprocesses)")
     parser.add_argument("--mutants", nargs="+", metavar="ID",
-                        help="only (re)test these mutant ids or patterns ('recede.server.streaming.server."
-                             "xǁAgentStreamsǁ_on_input*'); with --keep the other results stay")
+                        help="only (re)test these mutant ids or patterns "
+                             "('recede.server.streaming.server.xǁAgentStreamsǁ_on_input*'); "
+                             "with --keep the other results stay")
     parser.add_argument("--keep", action="store_true",
                         help="reuse the stage of the last run: only mutants of changed "
                              "functions are tested again (default: a fresh stage)")
@@ -706,12 +736,12 @@ def main(argv: list[str] | None = None) -> int:
         return _mutmut_driver(args.mutmut_driver)
     if args.list:
         for name, (file, tests) in MODULES.items():
-            print(f"{name:<18} server/{file:<22} focused tests: {', '.join(tests)}")
+            print(f"{name:<18} {file:<36} focused tests: {', '.join(tests)}")
         return 0
     names = []
     for pattern in args.modules or list(MODULES):
         matched = [n for n in MODULES if fnmatch.fnmatch(n, pattern)
-                   or MODULES[n][0] in (pattern, pattern.removeprefix("server/"))]
+                   or MODULES[n][0] in (pattern, f"server/{pattern}")]
         if not matched:
             print(f"mutation: unknown module {pattern!r}; modules: {', '.join(MODULES)}",
                   file=sys.stderr)
