@@ -2,7 +2,9 @@
 
 numpy in, numpy and dataclasses out (never protos); every call carries a deadline; every server
 error is raised as :class:`AgentError` with its status code. Without a server address the client
-starts a private ``recede serve`` subprocess on a free loopback port and stops it on close.
+starts a private ``recede serve`` subprocess on a free loopback port and stops it on close. Code
+written for MJPC's client runs as written: ``Agent(task_id, model=mujoco_model)`` sends the model
+compiled (mjb), and :meth:`Agent.best_trajectory` reads as MJPC's dict (``traj["states"]``).
 
     with Agent("cartpole") as agent:
         agent.set_state(qpos=[0.0, 3.1], qvel=[0.0, 0.0])
@@ -16,18 +18,25 @@ import contextlib
 import subprocess
 import sys
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import grpc
 import numpy as np
 
-from recede.protocol.state import State
 from recede.protocol.messages import array, parameter_message, settings_message, state_message
+from recede.protocol.state import State
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
+if TYPE_CHECKING:
+    import mujoco
+
 DEFAULT_TIMEOUT = 30.0  # seconds per call
+# Seconds to wait for the server at ``server_address`` to answer before raising UNAVAILABLE: a
+# server that is not running fails fast instead of after the call deadline.
+DEFAULT_CONNECT_TIMEOUT = 2.0
 
 
 class AgentError(Exception):
@@ -44,8 +53,12 @@ class AgentError(Exception):
 
 
 @dataclass(frozen=True)
-class BestTrajectory:
-    """The plan's predicted trajectory.
+class BestTrajectory(Mapping):
+    """The plan's predicted trajectory; also a read-only mapping of its fields, as MJPC's dict.
+
+    ``traj.states`` and ``traj["states"]`` are the same array; ``keys()`` lists every field
+    (MJPC's ``states``, ``actions`` and ``times``, with the same shapes, then ``costs``,
+    ``traces`` and ``total_return``), and ``dict(traj)`` copies them.
 
     Attributes:
         times: ``(T,)`` s.
@@ -62,6 +75,30 @@ class BestTrajectory:
     costs: np.ndarray
     traces: np.ndarray
     total_return: float
+
+    def __getitem__(self, key: str) -> Any:
+        if key not in _TRAJECTORY_KEYS:
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(_TRAJECTORY_KEYS)
+
+    def __len__(self) -> int:
+        return len(_TRAJECTORY_KEYS)
+
+
+# MJPC's keys first (its dict has only these), then recede's additions.
+_TRAJECTORY_KEYS = ("states", "actions", "times", "costs", "traces", "total_return")
+
+
+def model_mjb(model: mujoco.MjModel) -> bytes:
+    """A compiled model's bytes (``mj_saveModel``), as MJPC's client sends a model."""
+    import mujoco  # only a caller holding an MjModel needs MuJoCo; the client does not
+
+    buffer = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return buffer.tobytes()
 
 
 @dataclass(frozen=True)
@@ -131,21 +168,31 @@ class Agent(contextlib.AbstractContextManager):
 
     Args:
         task_id: the task to create an agent for (ignored when attaching with ``agent_id``).
+        model: an ``mujoco.MjModel`` to use instead of the task's own, sent compiled (mjb) as
+            MJPC's client does; it must declare the task's cost terms and the names its residual
+            reads (e.g. ``mujoco.MjModel.from_xml_path`` of the task's file, edited).
         server_address: ``host:port`` of a running server; None starts a private one.
         agent_id: attach to this existing agent instead of creating one (it is then not closed).
         planner: planner name (default: the task's).
         settings: setting overrides by full numeric name.
         seed: random seed of the agent.
-        model_xml: a self-contained task MJCF to use instead of the task's own.
+        model_xml: a self-contained task MJCF to use instead of the task's own (exclusive with
+            ``model``).
         timeout: deadline of every call (s).
+        connect_timeout: how long to wait for the server at ``server_address`` to answer (s;
+            default 2). Raise it to wait for a server that is still starting; a private server
+            (no ``server_address``) is waited for up to ``timeout``.
 
     Raises:
-        AgentError: the server rejected the agent (unknown task, bad settings, ...).
+        AgentError: no server answered (``UNAVAILABLE``), or the server rejected the agent
+            (unknown task, bad settings, a model that breaks the task specification, ...).
+        ValueError: neither ``task_id`` nor ``agent_id``, or both ``model`` and ``model_xml``.
     """
 
     def __init__(
         self,
         task_id: str | None = None,
+        model: mujoco.MjModel | None = None,
         *,
         server_address: str | None = None,
         agent_id: str | None = None,
@@ -154,18 +201,27 @@ class Agent(contextlib.AbstractContextManager):
         seed: int = 0,
         model_xml: str | None = None,
         timeout: float = DEFAULT_TIMEOUT,
+        connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
     ):
+        if model is not None and model_xml is not None:
+            raise ValueError("give model or model_xml, not both")
+        mjb = model_mjb(model) if model is not None and agent_id is None else None
         self.timeout = timeout
         self._process = None
         if server_address is None:
             self._process, server_address = start_server()
+            connect_timeout = max(connect_timeout, timeout)  # it listens already
         self.server_address = server_address
         self._channel = grpc.insecure_channel(server_address)
         try:
-            grpc.channel_ready_future(self._channel).result(timeout=timeout)
+            grpc.channel_ready_future(self._channel).result(timeout=connect_timeout)
         except grpc.FutureTimeoutError:
             self.close()
-            raise RuntimeError(f"no recede server at {server_address} within {timeout} s") from None
+            raise AgentError(
+                grpc.StatusCode.UNAVAILABLE,
+                f"no recede server answered at {server_address} within {connect_timeout:g} s "
+                "(is `recede serve` running there? pass connect_timeout= to wait longer for one "
+                "that is starting)") from None
         self._stub = agent_pb2_grpc.AgentStub(self._channel)
         self._owned = agent_id is None
         if agent_id is None:
@@ -178,6 +234,8 @@ class Agent(contextlib.AbstractContextManager):
                                             settings=overrides, seed=seed)
             if model_xml is not None:
                 request.model.xml = model_xml
+            elif mjb is not None:
+                request.model.mjb = mjb
             try:
                 self.description = self._call("CreateAgent", request)
             except AgentError:
@@ -376,7 +434,13 @@ class Agent(contextlib.AbstractContextManager):
                                pb.GetAllModesRequest(agent_id=self.agent_id)).mode_names)
 
     def best_trajectory(self) -> BestTrajectory | None:
-        """The plan's trajectory (None before the first plan)."""
+        """The plan's trajectory (None before the first plan).
+
+        It also reads as MJPC's dict: ``traj["states"]`` ``(T, nq + nv + na)``,
+        ``traj["actions"]`` ``(T - 1, nu)``, ``traj["times"]`` ``(T,)``. Unlike MJPC's, it
+        needs no ``model`` on the client (the server sends the shapes), and it is None, not
+        arrays, before the first planner step.
+        """
         r = self._call("GetBestTrajectory", pb.GetBestTrajectoryRequest(agent_id=self.agent_id))
         if r.steps == 0:
             return None

@@ -30,7 +30,7 @@ if TYPE_CHECKING:
         OutOfRangeError,
         RecedeError,
     )
-    from recede.server.engine.registry import load_task, task_definitions
+    from recede.server.engine.registry import load_task, task_definition, task_definitions
     from recede.server.engine.spec import TaskSpec, TaskSpecError
     from recede.server.engine.state import State
     from recede.server.engine.task import ClosedLoopLog, Rollout, Success, Task
@@ -51,6 +51,7 @@ _EXPORTS = {
     "TaskSpec": "spec",
     "TaskSpecError": "spec",
     "load_task": "registry",
+    "task_definition": "registry",
     "task_definitions": "registry",
 }
 
@@ -70,6 +71,7 @@ __all__ = [
     "TaskSpecError",
     "load_task",
     "quat",
+    "task_definition",
     "task_definitions",
 ]
 

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import socket
+import threading
+import time
 
 import grpc
 import numpy as np
@@ -10,9 +13,14 @@ import pytest
 from conftest import wait_until
 
 from recede.client import Agent, AgentError
+from recede.client.agent import DEFAULT_CONNECT_TIMEOUT
 from recede.server.tools.serve import create_server
 
 WAIT_S = 60.0  # deadline of a wait on a condition: a hang guard, not a speed requirement
+# A client pointed at a closed port gives up after its 2 s connect timeout: this bound is that
+# plus generous slack (the only timed assertion here).
+NO_SERVER_BOUND_S = 3.0
+LATE_START_S = DEFAULT_CONNECT_TIMEOUT + 0.5  # a server that starts after the default wait
 # Residuals and states cross the wire as float64: they match a local computation up to round-off.
 VALUE_TOL = 1e-12
 
@@ -103,6 +111,38 @@ def test_errors_are_agent_errors(address):
     with pytest.raises(AgentError) as e:
         Agent(server_address=address, agent_id="missing-7")
     assert e.value.code == grpc.StatusCode.NOT_FOUND
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_no_server_fails_fast_with_unavailable():
+    start = time.monotonic()
+    with pytest.raises(AgentError) as e:
+        Agent("cartpole", server_address=f"127.0.0.1:{_closed_port()}")
+    elapsed = time.monotonic() - start
+    assert e.value.code == grpc.StatusCode.UNAVAILABLE and "connect_timeout" in e.value.details
+    assert elapsed < NO_SERVER_BOUND_S, elapsed
+
+
+def test_connect_timeout_waits_for_a_server_that_is_starting():
+    port = _closed_port()
+    servers = []
+    # The server comes up later than the default connect timeout: only waiting longer reaches it.
+    starter = threading.Timer(LATE_START_S,
+                              lambda: servers.append(create_server("127.0.0.1", port)))
+    starter.start()
+    try:
+        with Agent("particle", server_address=f"127.0.0.1:{port}",
+                   connect_timeout=WAIT_S) as agent:
+            assert agent.get_state().qpos.shape == (2,)
+    finally:
+        starter.join()
+        for server in servers:
+            server.stop(grace=None)
 
 
 def test_private_server_subprocess():

@@ -2,15 +2,30 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
-
 from conftest import POINT_XML, PointTask, make_task, point_xml
+
 from recede.server.engine.errors import NotFoundError
 from recede.server.engine.norms import NormType
+from recede.server.engine.planners import settings_by_prefix
 from recede.server.engine.registry import load_task
-from recede.server.engine.spec import NumericParameter, SelectionParameter, TaskSpecError
+from recede.server.engine.spec import (
+    NumericParameter,
+    SelectionParameter,
+    TaskSpecError,
+    load_mjb,
+    parse_task_spec,
+)
 from recede.server.engine.task import Rollout
+
+
+class Smooth(PointTask):
+    """The point task with a third, 1-D term (the x velocity)."""
+
+    def residual(self, rollout, params):
+        return np.concatenate([super().residual(rollout, params), rollout.qvel[..., :1]], axis=-1)
 
 
 def test_point_task_spec(point_task):
@@ -63,6 +78,11 @@ def test_parameters_modes_and_own_numerics():
     ('<user name="Bad" dim="1" user="0 -1 0 1"/>', "weight must be >= 0, got -1"),
     ('<user name="Bad" dim="1" user="0 1 2 1"/>', "weight range lo <= hi expected"),
     ('<user name="Bad" dim="1" user="0 1 0 1 7"/>', "norm quadratic takes 0 parameter(s)"),
+    # Zeros after the parameters are MuJoCo's padding; a non-zero value there is not.
+    ('<user name="Bad" dim="1" user="0 1 0 1 0 3 0"/>',
+     "norm quadratic takes 0 parameter(s) after 'norm weight lo hi', got 2 (only zeros"),
+    ('<user name="Bad" dim="2" user="2 1 0 1 0.1 0 0 4"/>', "norm l2 takes 1 parameter(s) after "
+     "'norm weight lo hi', got 4 (only zeros, MuJoCo's padding, may follow them)"),
 ])
 def test_cost_term_errors_name_the_term(sensors, message):
     with pytest.raises(TaskSpecError) as e:
@@ -70,20 +90,57 @@ def test_cost_term_errors_name_the_term(sensors, message):
     assert "'Bad'" in str(e.value) and message in str(e.value)
 
 
-def test_user_sensors_must_come_first():
+def test_cost_sensors_may_follow_other_sensors():
+    # A model's own sensors first (e.g. an included robot's), then the block of cost terms.
     xml = point_xml().replace(
         '<user name="Position"', '<framepos name="early" objtype="body" objname="mass"/>\n'
         '<user name="Position"')
-    with pytest.raises(TaskSpecError, match=r"'Position'\) is a user sensor after sensor 0 "
-                       r"\('early'\).*must come first"):
-        make_task(xml)
+    task = make_task(xml)
+    assert task.spec.term_names == ("Position", "Control")
+    assert task.spec.cost_sensors == slice(3, 7)  # after early's 3 values
+    assert task.sensor("early") == slice(0, 3) and task.sensor("pos") == slice(10, 13)
+    assert [t.adr for t in task.spec.traces] == [7]
+    assert make_task(point_xml()).spec.cost_sensors == slice(0, 4)
 
 
 def test_user_sensors_must_be_contiguous():
     xml = point_xml(sensors='<framepos name="mid" objtype="body" objname="mass"/>'
                     '<user name="Late" dim="1" user="0 1 0 1"/>')
-    with pytest.raises(TaskSpecError, match=r"'Late'\) is a user sensor after sensor 2 \('mid'\)"):
+    with pytest.raises(TaskSpecError, match=r"sensor 3 \('Late'\) is a user sensor after sensor 2 "
+                       r"\('mid'\), which ends the block of cost terms that starts at sensor 0 "
+                       r"\('Position'\): cost-term user sensors must be one contiguous block"):
         make_task(xml)
+
+
+def test_zero_padding_of_user_data_is_ignored():
+    # What MjSpec.to_xml() writes and a compiled model holds: every sensor's user data padded
+    # with zeros to the longest (nuser_sensor).
+    padded = point_xml(sensors='<user name="Smooth" dim="1" user="6 1 0 1 0.5 0 0"/>').replace(
+        'user="0 10 0 100"', 'user="0 10 0 100 0 0 0"')
+    plain = point_xml(sensors='<user name="Smooth" dim="1" user="6 1 0 1 0.5"/>')
+    assert make_task(padded, Smooth).spec.terms == make_task(plain, Smooth).spec.terms
+    assert make_task(plain, Smooth).spec.terms[2].params == (0.5,)
+
+
+def _mjb(xml: str) -> bytes:
+    model = mujoco.MjModel.from_xml_string(xml)
+    buffer = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return buffer.tobytes()
+
+
+def test_compiled_models_pad_user_data_and_extra_values_are_still_errors():
+    # A compiled model pads Position's user data to Smooth's 5 values: the padding is ignored.
+    plain = point_xml(sensors='<user name="Smooth" dim="1" user="6 1 0 1 0.5"/>')
+    view, model = load_mjb(_mjb(plain))
+    assert model.nuser_sensor == 5
+    spec = parse_task_spec(view, model, settings_by_prefix())
+    assert spec.terms == make_task(plain, Smooth).spec.terms
+    bad = point_xml(sensors='<user name="Bad" dim="1" user="0 1 0 1 0.5"/>')
+    view, model = load_mjb(_mjb(bad))
+    with pytest.raises(TaskSpecError, match=r"cost term 'Bad': norm quadratic takes 0 "
+                       r"parameter\(s\) after 'norm weight lo hi', got 1 \(only zeros"):
+        parse_task_spec(view, model, settings_by_prefix())
 
 
 def test_no_cost_terms():
@@ -112,7 +169,8 @@ def test_actuator_without_ctrlrange():
     ('<numeric name="task_risk" data="1 2"/>', "'task_risk' takes one finite value"),
     ('<numeric name="residual_Goal" data="2 -1 1"/>', "value 2 outside its range [-1, 1]"),
     ('<numeric name="residual_Goal" data="1 2"/>', "data must be \"value\" or \"value lo hi\""),
-    ('<numeric name="residual_select_Gait" data="0"/>', "needs a <text name=\"residual_list_Gait\""),
+    ('<numeric name="residual_select_Gait" data="0"/>',
+     "needs a <text name=\"residual_list_Gait\""),
     ('<numeric name="residual_select_Gait" data="3"/><text name="residual_list_Gait" data="A|B"/>',
      "option index in [0, 1], got [3.0]"),
     ('<text name="residual_list_Gait" data="A|B"/>', "has no matching numeric"),

@@ -280,14 +280,18 @@ def task_definitions() -> dict[str, TaskDefinition]:
 
 
 def task_definition(name: str) -> TaskDefinition:
-    """A task by name, matched case-insensitively (as MJPC's task ids).
+    """A task by name, matched case-insensitively, spaces as underscores.
+
+    So MJPC's task ids name the same tasks: ``"Quadruped Flat"`` is ``quadruped_flat``,
+    ``"Cartpole"`` is ``cartpole``.
 
     Raises:
         NotFoundError: listing the available tasks.
     """
     tasks = _all()
+    wanted = "_".join(name.split()).lower()
     for key, definition in tasks.items():
-        if key.lower() == name.lower():
+        if key.lower() == wanted:
             return definition
     raise NotFoundError("task", name, tasks)
 

@@ -2,7 +2,11 @@
 
 A task file declares (see the specification's "Task Specification"):
 
-* cost terms as the leading, contiguous ``<user>`` sensors, ``user="norm weight lo hi params..."``;
+* cost terms as ``<user>`` sensors, ``user="norm weight lo hi params..."``, in one contiguous
+  block anywhere among the sensors (MJPC wants them first; here a robot model with its own sensors
+  may be included before them); zeros after a norm's parameters are ignored (MuJoCo pads every
+  sensor's ``user`` data with zeros to the longest, e.g. in ``MjSpec.to_xml()`` or a compiled
+  model), any other extra value is an error;
 * settings as ``<custom><numeric>``: ``agent_*``, planner-prefixed (``sampling_*``, ...) and
   ``task_risk``; an unknown name under one of these prefixes is an error;
 * task parameters ``residual_<name>`` (``data="value [lo hi]"``) and selections
@@ -109,6 +113,9 @@ class TaskSpec:
         risk: default risk parameter ``R`` (``task_risk``).
         traces: the trace sensors.
         agent: the ``agent_*`` settings.
+        cost_sensors: the cost-term sensors' block of ``sensordata`` (they read 0 there: the
+            residual comes from :meth:`Task.residual`, not from a sensor callback); it need not
+            start at 0.
         planner_numerics: numerics under a planner prefix, by full name (validated; an agent
             parses them, with its overrides, into its planner's settings).
         numerics: the task's own numerics (no known prefix), by name.
@@ -122,6 +129,7 @@ class TaskSpec:
     risk: float
     traces: tuple[TraceSensor, ...]
     agent: AgentSettings
+    cost_sensors: slice
     planner_numerics: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
     numerics: Mapping[str, tuple[float, ...]] = field(default_factory=dict)
     texts: Mapping[str, str] = field(default_factory=dict)
@@ -136,24 +144,29 @@ def _sensor_label(i: int, name: str) -> str:
     return f"sensor {i} ('{name}')" if name else f"sensor {i} (unnamed)"
 
 
-def _parse_terms(spec: mujoco.MjSpec) -> tuple[CostTerm, ...]:
+def _parse_terms(spec: mujoco.MjSpec) -> tuple[tuple[CostTerm, ...], range]:
+    """The cost terms, and the sensor ids of their block."""
     terms: list[CostTerm] = []
-    first_other: str | None = None
+    first: int | None = None  # sensor id of the first cost term
+    block_end: str | None = None  # the first other sensor after the block of cost terms
     adr = 0
     for i, sensor in enumerate(spec.sensors):
-        if sensor.type != mujoco.mjtSensor.mjSENS_USER:
-            if first_other is None:
-                first_other = _sensor_label(i, sensor.name)
-            continue
         label = _sensor_label(i, sensor.name)
-        if first_other is not None:
+        if sensor.type != mujoco.mjtSensor.mjSENS_USER:
+            if first is not None and block_end is None:
+                block_end = label
+            continue
+        if block_end is not None:
             raise TaskSpecError(
-                f"{label} is a user sensor after {first_other}: cost-term user sensors must come "
-                "first and be contiguous"
+                f"{label} is a user sensor after {block_end}, which ends the block of cost terms "
+                f"that starts at {_sensor_label(first, terms[0].name)}: cost-term user sensors "
+                "must be one contiguous block (other sensors may come before or after it)"
             )
+        if first is None:
+            first = i
         if not sensor.name:
             raise TaskSpecError(f"{label}: cost-term user sensors need a name")
-        user = list(sensor.userdata)
+        user = [float(v) for v in sensor.userdata]
         if len(user) < 4:
             raise TaskSpecError(
                 f"cost term '{sensor.name}': user=\"norm weight lo hi [params...]\" needs at least "
@@ -166,18 +179,25 @@ def _parse_terms(spec: mujoco.MjSpec) -> tuple[CostTerm, ...]:
             )
         norm = NormType(int(user[0]))
         nparams = NORM_PARAMETER_COUNT[norm]
-        params = tuple(float(p) for p in user[4:])
-        if len(params) != nparams:
+        params = tuple(user[4:4 + nparams])
+        # MuJoCo pads every sensor's user data with zeros to the longest (nuser_sensor): zeros
+        # after the norm's parameters are padding, anything else is a mistake.
+        extra = user[4 + nparams:]
+        if len(params) != nparams or any(v != 0.0 for v in extra):
+            given = len(params) + len(extra)
+            while given > nparams and user[4 + given - 1] == 0.0:  # trailing zeros: padding
+                given -= 1
             raise TaskSpecError(
                 f"cost term '{sensor.name}': norm {norm.name.lower()} takes {nparams} "
-                f"parameter(s) after 'norm weight lo hi', got {len(params)}"
+                f"parameter(s) after 'norm weight lo hi', got {given}"
+                + (" (only zeros, MuJoCo's padding, may follow them)" if extra else "")
             )
         for k, p in enumerate(params):
             if not p > 0.0:
                 raise TaskSpecError(
                     f"cost term '{sensor.name}': norm parameter {k} must be > 0, got {p:g}"
                 )
-        weight, lo, hi = (float(v) for v in user[1:4])
+        weight, lo, hi = user[1:4]
         if not (math.isfinite(weight) and weight >= 0.0):
             raise TaskSpecError(f"cost term '{sensor.name}': weight must be >= 0, got {weight:g}")
         if not lo <= hi:
@@ -190,8 +210,8 @@ def _parse_terms(spec: mujoco.MjSpec) -> tuple[CostTerm, ...]:
         terms.append(CostTerm(sensor.name, len(terms), dim, adr, norm, weight, (lo, hi), params))
         adr += dim
     if not terms:
-        raise TaskSpecError("the task declares no cost terms: add <user> sensors first in <sensor>")
-    return tuple(terms)
+        raise TaskSpecError("the task declares no cost terms: add <user> sensors in <sensor>")
+    return tuple(terms), range(first, first + len(terms))
 
 
 def _parse_parameters(
@@ -278,7 +298,7 @@ def parse_task_spec(
                 f"actuator '{name}' has no ctrlrange: planners need ctrlrange=\"lo hi\" on every "
                 "actuator"
             )
-    terms = _parse_terms(spec)
+    terms, term_sensors = _parse_terms(spec)
     numerics = {n.name: tuple(float(v) for v in n.data) for n in spec.numerics}
     texts = {t.name: t.data for t in spec.texts}
 
@@ -290,7 +310,8 @@ def parse_task_spec(
         elif name.startswith("task_"):
             if name not in _TASK_NUMERICS:
                 raise TaskSpecError(
-                    f"unknown setting '{name}'; known 'task_*' numerics: {', '.join(_TASK_NUMERICS)}"
+                    f"unknown setting '{name}'; known 'task_*' numerics: "
+                    f"{', '.join(_TASK_NUMERICS)}"
                 )
         elif not name.startswith(_RESERVED_PREFIXES):
             own[name] = data
@@ -323,6 +344,9 @@ def parse_task_spec(
         risk=float(risk_data[0]),
         traces=_parse_traces(spec, model),
         agent=agent,
+        cost_sensors=slice(
+            int(model.sensor_adr[term_sensors[0]]),
+            int(model.sensor_adr[term_sensors[-1]] + model.sensor_dim[term_sensors[-1]])),
         planner_numerics=MappingProxyType(planner_numerics),
         numerics=MappingProxyType(own),
         texts=MappingProxyType(texts),
@@ -344,9 +368,9 @@ class _Element:
 class ModelSpecView:
     """What :func:`parse_task_spec` reads from an ``MjSpec``, recovered from a compiled model.
 
-    A compiled model pads every sensor's ``user`` data with zeros to the longest; the norm id says
-    how many values a cost term has, so the padding is dropped (a missing norm parameter then
-    reads as 0 and is reported as not positive).
+    A compiled model pads every sensor's ``user`` data with zeros to the longest; the parser
+    ignores zeros after a norm's parameters, as in XML (a missing norm parameter then reads as 0
+    and is reported as not positive).
     """
 
     sensors: tuple
@@ -355,14 +379,11 @@ class ModelSpecView:
 
     @classmethod
     def of(cls, model: mujoco.MjModel) -> ModelSpecView:
+        """The view of a compiled model."""
         name = lambda obj, i: mujoco.mj_id2name(model, obj, i) or ""  # noqa: E731
         sensors = []
         for i in range(model.nsensor):
             user = tuple(float(v) for v in model.sensor_user[i])
-            if model.sensor_type[i] == mujoco.mjtSensor.mjSENS_USER and user:
-                norm = int(user[0])
-                if user[0] == norm and norm in NormType._value2member_map_:
-                    user = user[:4 + NORM_PARAMETER_COUNT[NormType(norm)]]
             sensors.append(_Element(name(mujoco.mjtObj.mjOBJ_SENSOR, i),
                                     type=mujoco.mjtSensor(model.sensor_type[i]),
                                     dim=int(model.sensor_dim[i]), userdata=user))
