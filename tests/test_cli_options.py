@@ -81,7 +81,8 @@ def test_particle_cannot_succeed_that_fast():
 def test_demo_planner_option(tmp_path, capsys):
     code, default = _demo_json(tmp_path, "particle", "--duration", str(TOO_SHORT_S))
     assert code == 1 and default["planner"] == "sampling"
-    for planner in ("ilqg", "gradient"):
+    from recede.server.engine.planners import PLANNERS
+    for planner in [name for name in PLANNERS if name != default["planner"]]:
         code, data = _demo_json(tmp_path, "particle", "--planner", planner, "--duration",
                                 str(TOO_SHORT_S))
         assert code == 1 and data["planner"] == planner

@@ -6,16 +6,17 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import PointTask, make_task, point_xml
+
 from recede.server.engine.agent import Agent
 from recede.server.engine.cost import evaluate
+from recede.server.engine.errors import NotFoundError
 from recede.server.engine.planners import PLANNERS, SamplingPlanner, planner_class
 from recede.server.engine.planners.base import line_search_steps, trace_columns
 from recede.server.engine.spec import TraceSensor
-from recede.server.engine.errors import NotFoundError
 
 NAMES = sorted(PLANNERS)
+DERIVATIVE_PLANNERS = [name for name in NAMES if PLANNERS[name].differentiable]
 
 
 def _agent(planner, seed=0, task=None, **settings):
@@ -61,7 +62,7 @@ def test_previous_policy_action_is_bit_identical(planner):
     before = [agent.get_action(time=t) for t in (0.0, 0.05, 0.13)]
     agent.planner_step()
     after_prev = [agent.get_action(time=t, use_previous_policy=True) for t in (0.0, 0.05, 0.13)]
-    for a, b in zip(before, after_prev):
+    for a, b in zip(before, after_prev, strict=True):
         np.testing.assert_array_equal(a, b)
 
 
@@ -120,7 +121,7 @@ def test_sampling_never_gets_worse_at_a_fixed_state():
     # return can only go down.
     agent = _agent("sampling")
     returns = [agent.planner_step().best_return for _ in range(20)]
-    assert all(b <= a + 1e-12 for a, b in zip(returns, returns[1:]))
+    assert all(b <= a + 1e-12 for a, b in zip(returns[:-1], returns[1:], strict=True))
     assert returns[-1] < returns[0]
 
 
@@ -150,11 +151,12 @@ def test_planner_lookup():
     assert planner_class("iLQG") is PLANNERS["ilqg"] and planner_class(2) is PLANNERS["ilqg"]
     with pytest.raises(NotFoundError, match=r"planner index '3 \(ilqs\)' not found; available: 0"):
         planner_class(3)
-    with pytest.raises(NotFoundError, match="planner 'mppi' not found; available: sampling, gradient, ilqg"):
+    with pytest.raises(NotFoundError,
+                       match=f"planner 'mppi' not found; available: {', '.join(PLANNERS)}$"):
         planner_class("mppi")
 
 
-@pytest.mark.parametrize("planner", ["gradient", "ilqg"])
+@pytest.mark.parametrize("planner", DERIVATIVE_PLANNERS)
 def test_derivative_planners_reach_the_goal_from_rest(planner):
     # MJPC's acceptance case: from rest, within about a centimetre of the goal in tens of
     # iterations. Here 50 iterations, one per 0.04 s of plant time (4 plant steps), 2 s in all;
@@ -385,7 +387,7 @@ def test_gradient_step_moves_a_node_by_half_its_range():
     assert np.all(agent.planner.policy.values < agent.planner.problem.ctrl_upper)  # unclipped
 
 
-@pytest.mark.parametrize("planner", ["gradient", "ilqg"])
+@pytest.mark.parametrize("planner", DERIVATIVE_PLANNERS)
 def test_plans_stay_within_the_control_range(planner):
     # Node values (not only the clamped actions read from them) stay in range: a node beyond a
     # bound would bend the interpolation between nodes.
@@ -401,7 +403,7 @@ def test_plans_stay_within_the_control_range(planner):
     assert np.any(np.isclose(nodes, lo) | np.isclose(nodes, hi))
 
 
-@pytest.mark.parametrize("planner", ["gradient", "ilqg"])
+@pytest.mark.parametrize("planner", DERIVATIVE_PLANNERS)
 def test_derivative_planners_without_a_gradient_keep_the_plan(planner):
     # All weights zero: the return is 0 everywhere, so there is nothing to descend.
     agent = _agent(planner)

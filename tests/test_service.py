@@ -200,7 +200,8 @@ def test_catalogues(stub):
     tasks = {t.task_id: t for t in stub.ListTasks(pb.ListTasksRequest(), timeout=TIMEOUT).tasks}
     assert tasks["swimmer"].planner == "ilqg"
     planners = stub.ListPlanners(pb.ListPlannersRequest(), timeout=TIMEOUT).planners
-    assert [p.name for p in planners] == ["sampling", "gradient", "ilqg"]
+    from recede.server.engine.planners import PLANNERS
+    assert [p.name for p in planners] == list(PLANNERS)
     sampling = {s.name: s for s in planners[0].settings}
     assert list(sampling["sampling_trajectories"].default) == [10.0]
 
@@ -1123,7 +1124,7 @@ def test_catalogue_details(stub):
         assert task.horizon == spec.agent.horizon > 0, name
         assert list(task.cost_terms) == list(spec.term_names) and task.cost_terms, name
     planners = stub.ListPlanners(pb.ListPlannersRequest(), timeout=TIMEOUT).planners
-    assert [(p.name, p.index) for p in planners] == [("sampling", 0), ("gradient", 1), ("ilqg", 2)]
+    assert [(p.name, p.index) for p in planners] == [(c.name, c.index) for c in PLANNERS.values()]
     sampling = {s.name: s for s in planners[0].settings}
     assert sampling["sampling_trajectories"].doc == "candidate rollouts per iteration (N)"
     for p in planners:

@@ -13,6 +13,10 @@ settings (a frozen dataclass parsed from the task's ``<prefix>_*`` numerics) and
 
 Policies are immutable: a new iteration publishes a new object, so reading an action never waits
 for an iteration and the previous policy stays exactly as it was.
+
+A sampling planner need not write ``optimize`` at all: :class:`SamplingBasedPlanner` owns the
+iteration (nominal, rollouts, scoring, publishing, statistics) and asks the planner only how to
+draw candidates and, optionally, how to form the new nominal from them.
 """
 
 from __future__ import annotations
@@ -26,13 +30,20 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 import mujoco
 import numpy as np
 
+from recede.server.engine.cost import evaluate
+from recede.server.engine.spline import KnotSchedule, SplinePolicy
+
 if TYPE_CHECKING:
     from recede.server.engine.cost import Evaluation
     from recede.server.engine.parameters import CostConfig
     from recede.server.engine.rollout import RolloutEngine
-    from recede.server.engine.state import State
     from recede.server.engine.spec import TraceSensor
+    from recede.server.engine.state import State
     from recede.server.engine.task import Rollout, Task
+
+#: :attr:`Planner.index` of a planner that MJPC's ``agent_planner`` cannot select: it is chosen
+#: by name only (the default of plugins; see :mod:`recede.server.engine.planners`).
+NO_INDEX = -1
 
 
 @dataclass(frozen=True)
@@ -166,8 +177,9 @@ class Planner(abc.ABC):
     """Base class of planners.
 
     Class attributes:
-        name: registry name (``"sampling"``).
-        index: MJPC's ``agent_planner`` index.
+        name: registry name (``"sampling"``), lower case.
+        index: MJPC's ``agent_planner`` index, or :data:`NO_INDEX` (chosen by name only); the
+            rule for who takes which index is in :mod:`recede.server.engine.planners`.
         prefix: settings prefix in MJCF numerics.
         settings_type: the frozen settings dataclass.
         stochastic: whether iterations draw random numbers (from the seeded ``rng``).
@@ -178,7 +190,7 @@ class Planner(abc.ABC):
     stochastic: ClassVar[bool] = False
     differentiable: ClassVar[bool] = False
     name: ClassVar[str]
-    index: ClassVar[int]
+    index: ClassVar[int] = NO_INDEX
     prefix: ClassVar[str]
     settings_type: ClassVar[type]
 
@@ -273,3 +285,122 @@ class Planner(abc.ABC):
             total_seconds=time.perf_counter() - t_begin,
             phases=dict(phases),
         )
+
+
+class SamplingBasedPlanner(Planner):
+    """Template of the sampling planners: candidate plans on a spline, rolled out in one batch.
+
+    The base owns the iteration; a sampling planner supplies how candidates are drawn
+    (:meth:`draw_candidates`) and, unless the best candidate simply wins, how the new nominal is
+    formed from the scored candidates (:meth:`update_nominal`). One iteration:
+
+    1. **Nominal**: the published plan resampled onto ``S`` fresh spline nodes from the start time.
+    2. **Candidates**: ``draw_candidates(rng, nominal)``, clamped to the control range. The base
+       makes candidate 0 the nominal itself, so under a fixed cost and state the plan never gets
+       worse, and ``nominal_return`` is the resampled plan's return.
+    3. **Rollouts** of all candidates in one batch, scored by the task. A failed rollout returns
+       ``inf``: diverged, a non-finite cost, or non-finite controls (MuJoCo stops the rollout).
+    4. **Update**: ``update_nominal(candidates, returns)`` gives the new node values and the
+       candidate whose rollout stands for them (by default the best candidate, itself).
+    5. **Publish** only if that candidate did not fail and the new values are finite. Otherwise
+       the plan is kept (every candidate failed, say) and reported as the nominal, candidate 0.
+
+    Statistics: ``rollouts`` counts the candidates, ``winner`` is the reported candidate,
+    ``best_return`` its return, and the phase ``"rollout"`` is the batch's physics.
+
+    The settings must have the fields ``spline_points`` (``S``) and ``representation`` (0 zero,
+    1 linear, 2 cubic). Random numbers come only from the ``rng`` passed to
+    :meth:`draw_candidates` (the planner's seeded generator), so a seed fixes the plans. A
+    subclass that keeps state of its own sets it before calling ``super().__init__``, which
+    resets the plan.
+    """
+
+    stochastic = True
+
+    def __init__(self, problem: PlanningProblem, settings: Any, rng: np.random.Generator):
+        super().__init__(problem, settings, rng)
+        self._knots = KnotSchedule(problem.duration, problem.horizon_steps, problem.timestep,
+                                   settings.spline_points, settings.representation,
+                                   problem.ctrl_lower, problem.ctrl_upper)
+        self.reset()
+
+    @abc.abstractmethod
+    def draw_candidates(self, rng: np.random.Generator, nominal: np.ndarray) -> np.ndarray:
+        """Draws this iteration's candidate plans around the nominal.
+
+        Args:
+            rng: the planner's seeded generator; draw from nothing else.
+            nominal: ``(S, nu)`` node values of the resampled plan, within the control range.
+
+        Returns:
+            ``(K, S, nu)`` node values, ``K >= 1``. The base clamps them to the control range and
+            replaces row 0 with the nominal.
+        """
+
+    def update_nominal(self, candidates: np.ndarray, returns: np.ndarray) -> tuple[np.ndarray, int]:
+        """Forms the new plan from the scored candidates; by default the best candidate wins.
+
+        Args:
+            candidates: ``(K, S, nu)`` node values (clamped); row 0 is the nominal.
+            returns: ``(K,)`` total returns (lower is better); ``inf`` for failed rollouts.
+
+        Returns:
+            ``(S, nu)`` node values of the new plan (the base clamps them), and the index of the
+            candidate whose rollout is published as the plan's trajectory and whose return is
+            reported as ``best_return``. A planner whose new plan is none of the candidates (an
+            elite or weighted mean) names the candidate that stands for it.
+        """
+        winner = int(np.argmin(returns))
+        return candidates[winner], winner
+
+    def reset(self, initial_action: np.ndarray | None = None) -> None:
+        """Forgets the plan: ``initial_action`` (or zeros, clamped) is held until the first plan."""
+        p = self.problem
+        self._restart(SplinePolicy.initial(initial_action, self.settings.representation,
+                                           p.ctrl_lower, p.ctrl_upper))
+
+    def sample_candidates(self, nominal: np.ndarray) -> np.ndarray:
+        """Draws the candidates around a nominal plan, as an iteration does.
+
+        Args:
+            nominal: ``(S, nu)`` node values.
+
+        Returns:
+            ``(K, S, nu)`` candidates, clamped to the control range; candidate 0 is ``nominal``.
+
+        Raises:
+            ValueError: :meth:`draw_candidates` returned an array of the wrong shape.
+        """
+        drawn = np.asarray(self.draw_candidates(self.rng, nominal), dtype=float)
+        if drawn.ndim != 3 or drawn.shape[1:] != nominal.shape or len(drawn) == 0:
+            raise ValueError(f"{type(self).__name__}.draw_candidates: expected (K, "
+                             f"{', '.join(map(str, nominal.shape))}) node values with K >= 1, "
+                             f"got shape {drawn.shape}")
+        values = np.clip(drawn, self.problem.ctrl_lower, self.problem.ctrl_upper)
+        values[0] = nominal
+        return values
+
+    def optimize(self, start: State, config: CostConfig) -> IterationStats:
+        """Runs one iteration of the template (see the class docstring) and publishes its plan."""
+        t_begin = time.perf_counter()
+        p = self.problem
+        lo, hi = p.ctrl_lower, p.ctrl_upper
+        nodes = start.time + self._knots.node_offsets
+        values = self.sample_candidates(self._policy.actions(nodes))
+
+        t_roll = time.perf_counter()
+        rollout, failed = p.engine.rollout(start, self._knots.actions(values))
+        rollout_seconds = time.perf_counter() - t_roll
+        ev = evaluate(p.task.spec.terms, config.weights, config.risk,
+                      p.task.residuals(rollout, config.params), failed)
+
+        plan, winner = self.update_nominal(values, ev.returns)
+        winner, plan = int(winner), np.clip(plan, lo, hi)
+        if ev.failed[winner] or not np.isfinite(plan).all():
+            winner = 0  # the plan is kept: reported as the nominal (every candidate failed, say)
+        else:  # not failed: a finite return, and so a finite trajectory
+            self._publish(SplinePolicy(nodes, plan, self.settings.representation, lo, hi),
+                          trajectory_of(rollout, winner, ev, p.task.spec.traces), rollout)
+        return self._stats(t_begin, float(ev.returns[winner]), float(ev.returns[0]), winner,
+                           int(ev.failed.sum()), len(values), rollout_seconds,
+                           {"rollout": rollout_seconds})
