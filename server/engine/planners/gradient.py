@@ -3,8 +3,8 @@
 Each iteration resamples the current plan at the current time onto ``S`` nodes ``theta``, rolls
 it out, and computes the gradient of the total return with respect to the actions at the knots
 by a backward (adjoint) pass over the trajectory's derivatives
-(:func:`recede.server.engine.derivatives.return_gradient`). The spline is linear in its nodes, so the
-gradient with respect to the nodes is exact: ``dJ/dtheta = W^T dJ/du`` with ``W`` the
+(:func:`recede.server.engine.derivatives.return_gradient`). The spline is linear in its nodes, so
+the gradient with respect to the nodes is exact: ``dJ/dtheta = W^T dJ/du`` with ``W`` the
 interpolation matrix from nodes to knot actions. A line search over step sizes
 ``alpha = 1 .. min_linesearch_step`` (log-spaced) and 0 rolls all candidates
 ``clip(theta + alpha delta)`` out in one batch; the best non-failed candidate wins.
@@ -76,15 +76,18 @@ class GradientPlanner(Planner):
         self.reset()
 
     def reset(self, initial_action: np.ndarray | None = None) -> None:
+        """Starts over from ``initial_action`` held (or zeros, clamped)."""
         p = self.problem
         self._restart(SplinePolicy.initial(initial_action, self.settings.representation,
                                            p.ctrl_lower, p.ctrl_upper))
 
     def close(self) -> None:
+        """Releases the rollout and derivative threads."""
         super().close()
         self.derivatives.close()
 
     def optimize(self, start: State, config: CostConfig) -> IterationStats:
+        """One iteration: gradient by the adjoint pass, then a line search in one batch."""
         t_begin = _time.perf_counter()
         p, s = self.problem, self.settings
         lo, hi = p.ctrl_lower, p.ctrl_upper

@@ -188,6 +188,7 @@ class ILQGPlanner(Planner):
         self.reset()
 
     def reset(self, initial_action: np.ndarray | None = None) -> None:
+        """Starts over from ``initial_action`` held (or zeros), with the initial regularization."""
         p = self.problem
         self._restart(SplinePolicy.initial(initial_action, Interpolation.ZERO, p.ctrl_lower,
                                            p.ctrl_upper))
@@ -195,6 +196,7 @@ class ILQGPlanner(Planner):
         self._rate = 1.0
 
     def close(self) -> None:
+        """Releases the rollout and derivative threads."""
         super().close()
         self.derivatives.close()
 
@@ -209,6 +211,7 @@ class ILQGPlanner(Planner):
                         failed)
 
     def optimize(self, start: State, config: CostConfig) -> IterationStats:
+        """One iteration: derivatives, the backward pass, then the line search in one batch."""
         t_begin = _time.perf_counter()
         p, s = self.problem, self.settings
         T, N, dt = p.horizon_steps, s.num_rollouts, p.timestep
