@@ -69,6 +69,7 @@ class BuildPyWithProtos(build_py):
     """``build_py`` that generates the protocol code first."""
 
     def run(self) -> None:
+        """Generates the protocol code, then builds as ``build_py`` does."""
         generate_protos()
         super().run()
 

@@ -2,8 +2,8 @@
 
 Run from the repository root (after ``pip install -e .``)::
 
-    python benchmarks/bench_core.py            # writes BENCHMARKS.md and benchmarks/results/core.json
-    python benchmarks/bench_core.py --quick    # fewer repeats, for a smoke run
+    python benchmarks/bench_core.py          # writes BENCHMARKS.md and benchmarks/results/core.json
+    python benchmarks/bench_core.py --quick  # fewer repeats, for a smoke run
 
 What it measures, in one run:
 
@@ -35,19 +35,19 @@ import sys
 import time
 from pathlib import Path
 
+import bench_server
+import bench_stream
 import mujoco
+import mutation
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-import bench_server
-import bench_stream
-import mutation
 from recede.server.engine.agent import Agent
 from recede.server.engine.planners import settings_by_prefix
-from recede.server.tools import bench as taskbench
 from recede.server.engine.rollout import available_cpus
 from recede.server.engine.spec import load_mjcf, parse_task_spec
 from recede.server.engine.task import Task
+from recede.server.tools import bench as taskbench
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_RATIO = 1.15
@@ -361,8 +361,8 @@ def _markdown(results: dict) -> str:
         "",
         f"Target: ratio <= {TARGET_RATIO}.",
         "",
-        "| case | trajectories x steps | threads (execution) | iteration (ms) | raw rollout (ms) | ratio | "
-        "overhead (us) | MuJoCo pool, all CPUs (ms) |",
+        "| case | trajectories x steps | threads (execution) | iteration (ms) | raw rollout (ms) "
+        "| ratio | overhead (us) | MuJoCo pool, all CPUs (ms) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results["iteration"].items():

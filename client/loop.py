@@ -4,8 +4,8 @@
 plan: at each control step it sends its state (``SetState``; the server's transition may move
 goals, which the plant adopts), plans (``PlannerStep``, or reads the background plan when the
 server plans continuously) and then applies ``GetAction`` at every physics step. It offers what
-:func:`recede.server.tools.demo.run_closed_loop` drives, so a remote run reports exactly like a local
-``recede demo``.
+:func:`recede.server.tools.demo.run_closed_loop` drives, so a remote run reports exactly like a
+local ``recede demo``.
 """
 
 from __future__ import annotations

@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from recede.protocol.state import State
 from recede.protocol.messages import array
+from recede.protocol.state import State
 from recede.protocol.streams import INPUT_STATE, OUTPUT_STREAMS, ROOT, encoding_of, stream_of
 from recede.protocol.zenoh_config import client_config, open_session
 from recede.v1 import agent_pb2 as pb
@@ -319,8 +319,9 @@ class Streams(contextlib.AbstractContextManager):
 
         Args:
             agent: agent id (the server id must not be ``*``).
-            state: a ``recede.v1.State`` (or its bytes); or None with ``fields`` (``time``,
-                ``qpos``, ``qvel``, ...; arrays are flattened).
+            state: a ``recede.v1.State`` (or its bytes); or None to build one from ``fields``.
+            **fields: with ``state`` None, the state's fields (``time``, ``qpos``, ``qvel``, ...;
+                arrays are flattened).
         """
         if state is None:
             state = state_message(**fields)

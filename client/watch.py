@@ -33,7 +33,8 @@ def summary(stream: str, message) -> str:
         return (f"iter {message.iteration}  {len(message.names)} trace(s), "
                 f"{message.candidates.shape[0]} candidate path(s)")
     if stream == "costs":
-        return f"iter {message.iteration}  total {message.total:.4g}  return {message.total_return:.4g}"
+        return (f"iter {message.iteration}  total {message.total:.4g}  "
+                f"return {message.total_return:.4g}")
     if stream == "stats":
         return (f"iter {message.iterations}  best {message.best_return:.4g}  "
                 f"{message.iteration_seconds * 1e3:.2f} ms/iter  "
@@ -54,6 +55,7 @@ class Board:
         self.events: list[str] = []
 
     def on_sample(self, item: Received) -> None:
+        """Counts a received message and keeps its summary as the stream's latest."""
         key = (f"{item.server}/{item.agent}", item.stream)
         text = summary(item.stream, item.message)
         with self._lock:
@@ -61,6 +63,7 @@ class Board:
             self.latest[key] = text
 
     def on_liveliness(self, sample) -> None:
+        """Records an agent's liveliness token appearing (up) or vanishing (gone)."""
         import zenoh
 
         name = str(sample.key_expr).removeprefix(f"{ROOT}/")
@@ -90,7 +93,8 @@ class Board:
                 n = counts.get((agent, stream), 0)
                 rate = (n - previous.get((agent, stream), 0)) / dt if dt > 0 else 0.0
                 if n or stream != "status":
-                    lines.append(f"  {stream:<7} {rate:8.1f} Hz  {latest.get((agent, stream), '-')}")
+                    lines.append(f"  {stream:<7} {rate:8.1f} Hz  "
+                                 f"{latest.get((agent, stream), '-')}")
         for event in events:
             lines.append(f"  {event}")
         return "\n".join(lines), counts

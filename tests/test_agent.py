@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import re
 import threading
-import time
 
 import mujoco
 import numpy as np
 import pytest
-
 from conftest import PointTask, make_task, point_xml
+
 from recede.server.engine.agent import _MAX_AVERAGING_STEPS, Agent
 from recede.server.engine.errors import InvalidArgumentError, NotFoundError, OutOfRangeError
 from recede.server.engine.rollout import available_cpus
@@ -359,8 +358,10 @@ PLANT_STEPS = 5
 
 
 def _plant_oracle(agent, steps):
-    """The plant ``steps`` physics steps on from the agent's current state, by plain mj_step with
-    the policy's actions (no planning runs, so the policy is fixed)."""
+    """The plant ``steps`` physics steps on from the agent's current state.
+
+    By plain mj_step with the policy's actions (no planning runs, so the policy is fixed).
+    """
     data = mujoco.MjData(agent.model)
     agent.state.to_data(data)
     for _ in range(steps):

@@ -8,8 +8,8 @@ from types import SimpleNamespace
 import mujoco
 import numpy as np
 import pytest
-
 from conftest import make_task
+
 from recede.server.engine import derivatives as derivatives_module
 from recede.server.engine.cost import evaluate
 from recede.server.engine.derivatives import (
@@ -30,7 +30,9 @@ ARM_XML = """
 <mujoco>
   <option timestep="0.01" integrator="Euler"><flag contact="disable"/></option>
   <worldbody>
-    <body name="goal" mocap="true" pos="0.3 0.2 0.8"><geom size="0.01" contype="0" conaffinity="0"/></body>
+    <body name="goal" mocap="true" pos="0.3 0.2 0.8">
+      <geom size="0.01" contype="0" conaffinity="0"/>
+    </body>
     <body name="base" pos="0 0 1">
       <joint name="ball" type="ball" damping="0.2"/>
       <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03" mass="0.5"/>
@@ -141,7 +143,8 @@ def test_return_gradient_matches_finite_differences(arm, risk):
                 qvel[k - nv] += sign * step
             else:
                 act[k - 2 * nv] += sign * step
-            s = State(start.time, qpos, qvel, act, start.mocap_pos, start.mocap_quat, start.userdata)
+            s = State(start.time, qpos, qvel, act, start.mocap_pos, start.mocap_quat,
+                      start.userdata)
             Js.append(_returns(RolloutEngine(model, nthread=0), task, config, s, u[None])[0])
         fd_x[k] = (Js[0] - Js[1]) / (2 * step)
     np.testing.assert_allclose(dx0, fd_x, atol=_GRAD_TOL * np.abs(fd_x).max(), err_msg="dJ/dx0")

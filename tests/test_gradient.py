@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import make_task, point_xml
+
 from recede.server.engine.agent import Agent
 from recede.server.engine.cost import evaluate
 from recede.server.engine.derivatives import return_gradient

@@ -7,10 +7,10 @@ import warnings
 import mujoco
 import numpy as np
 import pytest
-
 from conftest import make_task, point_xml
+from test_derivatives import ARM_XML, ArmTask
+
 from recede.server.engine.agent import Agent
-from recede.server.tools.demo import run_closed_loop
 from recede.server.engine.cost import evaluate
 from recede.server.engine.planners.base import line_search_steps
 from recede.server.engine.planners.ilqg import FeedbackPolicy, regularization_factor
@@ -18,7 +18,7 @@ from recede.server.engine.riccati import Regularization, backward_pass
 from recede.server.engine.spline import Interpolation
 from recede.server.engine.state import State
 from recede.server.engine.tangent import DofPerturbation
-from test_derivatives import ARM_XML, ArmTask
+from recede.server.tools.demo import run_closed_loop
 
 
 def test_feedback_policy_action_formula():
@@ -157,7 +157,7 @@ def test_feedback_policy_schedule_hand_values():
                (2, 2, 0.0), (2, 2, 0.0)]
     u, ref_q, ref_v, ref_a, gain = policy.schedule(query)
     for b, (i, s) in enumerate(zip(segment, weight)):
-        lerp = lambda x: (1 - s) * x[i] + s * x[i + 1]  # noqa: E731
+        lerp = lambda x, i=i, s=s: (1 - s) * x[i] + s * x[i + 1]  # noqa: E731
         quat = lerp(qpos)[:4]
         np.testing.assert_allclose(ref_q[b, :4], quat / np.linalg.norm(quat), atol=1e-12)
         np.testing.assert_allclose(ref_q[b, 4:], lerp(qpos)[4:], atol=1e-12)  # not renormalised

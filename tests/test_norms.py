@@ -6,8 +6,8 @@ import warnings
 
 import numpy as np
 import pytest
-
 from conftest import fd_gradient
+
 from recede.server.engine.norms import (
     NORM_PARAMETER_COUNT,
     NormType,

@@ -11,6 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 from conftest import make_task, point_xml
+
 from recede.server.engine import rollout as rollout_module
 from recede.server.engine.rollout import Execution, RolloutEngine, available_cpus
 from recede.server.engine.state import State
@@ -22,7 +23,9 @@ PENDULUM_XML = """
   <option timestep="0.005"/>
   <size nuserdata="3"/>
   <worldbody>
-    <body name="goal" mocap="true" pos="0.3 0 1"><geom size="0.01" contype="0" conaffinity="0"/></body>
+    <body name="goal" mocap="true" pos="0.3 0 1">
+      <geom size="0.01" contype="0" conaffinity="0"/>
+    </body>
     <body name="arm" pos="0 0 1">
       <joint name="hinge" type="hinge" axis="0 1 0" damping="0.1"/>
       <geom type="capsule" fromto="0 0 0 0 0 -0.5" size="0.03" mass="0.4"/>
@@ -63,13 +66,15 @@ def _mj_step_loop(model, start, actions):
     data = mujoco.MjData(model)
     start.to_data(data)
     B, T, _ = actions.shape
-    qpos, qvel, act = np.zeros((B, T, model.nq)), np.zeros((B, T, model.nv)), np.zeros((B, T, model.na))
+    qpos, qvel, act = (
+        np.zeros((B, T, model.nq)), np.zeros((B, T, model.nv)), np.zeros((B, T, model.na)))
     times, sensors = np.zeros((B, T)), np.zeros((B, T, model.nsensordata))
     for b in range(B):
         mujoco.mj_resetData(model, data)
         start.to_data(data)
         for t in range(T):
-            qpos[b, t], qvel[b, t], act[b, t], times[b, t] = data.qpos, data.qvel, data.act, data.time
+            qpos[b, t], qvel[b, t], act[b, t], times[b, t] = (
+                data.qpos, data.qvel, data.act, data.time)
             data.ctrl[:] = actions[b, t]
             mujoco.mj_step(model, data)
             sensors[b, t] = data.sensordata  # computed at (x_t, u_t) inside this step
@@ -455,7 +460,8 @@ def test_closed_loop_matches_mj_step_with_feedback():
                 np.testing.assert_array_equal(rollout.ctrl[b, k], u)
                 mujoco.mj_step(model, data)
                 np.testing.assert_array_equal(rollout.sensordata[b, k], data.sensordata)
-        np.testing.assert_array_equal(rollout.sensor("goal")[:, 0], np.tile(start.mocap_pos, (nbatch, 1)))
+        np.testing.assert_array_equal(rollout.sensor("goal")[:, 0],
+                                      np.tile(start.mocap_pos, (nbatch, 1)))
         # User data cannot reach physics in a batch (it rejects Python callbacks): read it back.
         _, fields = engine._batches[(nbatch,)]
         np.testing.assert_array_equal(fields["userdata"], np.tile(start.userdata, (nbatch, 1)))

@@ -76,7 +76,8 @@ def test_slopes_are_finite_differences():
 
 
 def test_node_times():
-    np.testing.assert_allclose(node_times(1.0, 1.0, 5, Interpolation.CUBIC), [1, 1.25, 1.5, 1.75, 2])
+    np.testing.assert_allclose(node_times(1.0, 1.0, 5, Interpolation.CUBIC),
+                               [1, 1.25, 1.5, 1.75, 2])
     np.testing.assert_allclose(node_times(1.0, 1.0, 4, Interpolation.ZERO), [1, 1.25, 1.5, 1.75])
     np.testing.assert_array_equal(node_times(2.0, 1.0, 1, Interpolation.LINEAR), [2.0])
 

@@ -22,8 +22,6 @@ import zenoh
 from recede.client import Agent, start_server
 from recede.client.stream import Streams, decode
 from recede.protocol import messages
-from recede.server.streaming import payloads
-from recede.server.tools.serve import create_server
 from recede.protocol.zenoh_config import (
     free_loopback_port,
     load_config,
@@ -31,6 +29,8 @@ from recede.protocol.zenoh_config import (
     open_session,
     read_back,
 )
+from recede.server.streaming import payloads
+from recede.server.tools.serve import create_server
 
 DEADLINE = 20.0  # s: generous, for a loaded 2-core CI machine
 REPO = Path(__file__).resolve().parents[1]
@@ -226,9 +226,9 @@ def test_recede_watch_shows_rates_and_latest_values(remote):
         agent.start_planning()
         try:
             out = subprocess.run(
-                [sys.executable, "-m", "recede.server.tools.cli", "watch", "--connect", remote.endpoint,
-                 "--server", "test", "--agent", agent.agent_id, "--duration", "2.5",
-                 "--interval", "1"],
+                [sys.executable, "-m", "recede.server.tools.cli", "watch",
+                 "--connect", remote.endpoint, "--server", "test", "--agent", agent.agent_id,
+                 "--duration", "2.5", "--interval", "1"],
                 capture_output=True, text=True, timeout=60)
         finally:
             agent.stop_planning()
@@ -246,7 +246,8 @@ def test_recede_watch_shows_rates_and_latest_values(remote):
 
 
 def test_watch_rejects_unknown_streams():
-    out = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "watch", "--key", "planz"],
+    out = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "watch",
+                          "--key", "planz"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "unknown stream(s) planz" in out.stderr
 
@@ -452,7 +453,8 @@ def test_fast_stream_payloads_decode_as_the_plain_messages():
         agent.planner_step(2)
         traj, stats = agent.best_trajectory(), agent.stats
         plan = spb.Plan.FromString(payloads.plan_payload(traj, 2))
-        assert plan == spb.Plan(iteration=2, steps=len(traj.times), times=messages.tensor(traj.times),
+        assert plan == spb.Plan(iteration=2, steps=len(traj.times),
+                                times=messages.tensor(traj.times),
                                 states=messages.tensor(traj.states),
                                 actions=messages.tensor(traj.actions),
                                 total_return=traj.total_return)

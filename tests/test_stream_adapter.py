@@ -1,9 +1,9 @@
 """The Zenoh adapter's own logic, in process: what it declares, publishes and accepts.
 
 ``test_stream.py`` runs the adapter for real (a server subprocess, Zenoh on loopback). Here the
-same :class:`~recede.server.streaming.server.AgentStreams` runs against a recording stand-in for the Zenoh
-session, so every branch (watched or not, good and bad input, closing) is checked exactly and in
-this process, with the real agent behind it.
+same :class:`~recede.server.streaming.server.AgentStreams` runs against a recording stand-in for
+the Zenoh session, so every branch (watched or not, good and bad input, closing) is checked
+exactly and in this process, with the real agent behind it.
 """
 
 from __future__ import annotations
@@ -14,14 +14,13 @@ import threading
 import numpy as np
 import pytest
 import zenoh
-
 from conftest import make_task, point_xml, wait_until
+
 from recede.protocol import messages
-from recede.server.streaming import payloads
+from recede.protocol.streams import INPUT_STATE, OUTPUT_STREAMS, STREAM_TYPES
 from recede.server.engine.agent import Agent
-from recede.protocol.streams import STREAM_TYPES
+from recede.server.streaming import payloads
 from recede.server.streaming.server import AgentStreams
-from recede.protocol.streams import INPUT_STATE, OUTPUT_STREAMS
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import stream_pb2 as spb
 
@@ -191,7 +190,8 @@ def test_iteration_streams(streamed, caplog):
     traces = spb.Traces.FromString(_pub(session, "traces").wait_for(1)[0])
     assert list(traces.names) == ["trace0"] and traces.iteration == 1
     np.testing.assert_array_equal(messages.array(traces.best), traj.traces)
-    np.testing.assert_array_equal(messages.array(traces.candidates), agent.planner.candidate_traces())
+    np.testing.assert_array_equal(messages.array(traces.candidates),
+                                  agent.planner.candidate_traces())
     costs = spb.Costs.FromString(_pub(session, "costs").wait_for(1)[0])
     assert list(costs.terms) == ["Position", "Control"] and costs.iteration == 1
     assert costs.total_return == traj.total_return
@@ -275,7 +275,8 @@ def test_bad_input_is_reported_and_the_state_kept(streamed, data, message, caplo
     (payload,) = _pub(session, "status").payloads
     status = spb.Status.FromString(payload)
     assert status.level == spb.Status.ERROR and status.key == f"{KEY}/{INPUT_STATE}"
-    assert status.message.startswith(f"{KEY}/{INPUT_STATE}: rejected: ") and message in status.message
+    assert (status.message.startswith(f"{KEY}/{INPUT_STATE}: rejected: ")
+            and message in status.message)
     assert [r.getMessage() for r in caplog.records if r.name == "recede.server"] == [
         status.message]
 
@@ -312,8 +313,8 @@ def test_close_undeclares_everything_and_stops_listening(streamed):
 
 def test_stream_server_in_process():
     # The server's Zenoh side on a real session (loopback, explicit endpoint only).
-    from recede.server.streaming.server import StreamServer
     from recede.protocol.zenoh_config import free_loopback_port, loopback_config
+    from recede.server.streaming.server import StreamServer
 
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     with pytest.raises(ValueError, match="server id: 'bad id' cannot be a Zenoh key chunk"):

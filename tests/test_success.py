@@ -112,7 +112,8 @@ def _finish(task: Task, d: Draft) -> ClosedLoopLog:
     data = mujoco.MjData(task.model)
     values = np.empty((len(d.time), len(task.spec.terms)))
     for k in range(len(d.time)):
-        data.time, data.qpos[:], data.qvel[:], data.ctrl[:] = d.time[k], d.qpos[k], d.qvel[k], d.ctrl[k]
+        data.time, data.qpos[:], data.qvel[:], data.ctrl[:] = (
+            d.time[k], d.qpos[k], d.qvel[k], d.ctrl[k])
         data.mocap_pos[:], data.mocap_quat[:] = d.mocap_pos[k], d.mocap_quat[k]
         data.userdata[:] = d.userdata[k]
         mujoco.mj_forward(task.model, data)
@@ -139,8 +140,10 @@ def _bisect(f: Callable[[float], float], lo: float, hi: float, target: float) ->
 
 def _lift(task: Task, d: Draft, row: int, z_index: int, measure: Callable[[mujoco.MjData], float],
           target: float) -> None:
-    """Moves the root slide/free joint's height ``qpos[z_index]`` of one row so that
-    ``measure`` (a height, linear in the root's height) reads ``target``."""
+    """Moves the root slide/free joint's height ``qpos[z_index]`` of one row.
+
+    It moves so that ``measure`` (a height, linear in the root's height) reads ``target``.
+    """
     now = measure(_forward(task, d.qpos[row], d.mocap_pos[row]))
     d.qpos[row, z_index] += target - now
     after = measure(_forward(task, d.qpos[row], d.mocap_pos[row]))
@@ -154,7 +157,7 @@ def _lift(task: Task, d: Draft, row: int, z_index: int, measure: Callable[[mujoc
 
 
 def _particle_like(task: Task, variant: str, mocap: int) -> Draft:
-    """particle and swimmer: success is the goal (a mocap body) moving at least once."""
+    """Particle and swimmer: success is the goal (a mocap body) moving at least once."""
     d = _home(task)
     if variant == "passing":  # moved exactly once, the least that passes
         moved = d.time > DURATION_S / 2

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from recede.server.tools.conformance import ConformanceError, check_task
 from recede.server.engine.registry import task_definitions
+from recede.server.tools.conformance import ConformanceError, check_task
 
 TASKS = sorted(task_definitions())
 ROOT = Path(__file__).resolve().parents[1]

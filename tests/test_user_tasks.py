@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from recede.server.engine import registry
-from recede.server.tools.conformance import check_task
 from recede.server.engine.spec import TaskSpecError
+from recede.server.tools.conformance import check_task
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples" / "tasks"
@@ -120,7 +120,8 @@ def test_bad_paths_and_clashes_are_explained(tmp_path):
     with pytest.raises(TaskSpecError, match="importing it failed: SyntaxError"):
         registry.add_tasks(broken)
     nameless = tmp_path / "nameless.py"
-    nameless.write_text("from recede.server.engine.task import Task\n\nclass A(Task):\n    name = 'a'\n")
+    nameless.write_text("from recede.server.engine.task import Task\n\n"
+                        "class A(Task):\n    name = 'a'\n")
     with pytest.raises(TaskSpecError, match="needs a class attribute task_file"):
         registry.add_tasks(nameless)
 

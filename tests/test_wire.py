@@ -6,16 +6,16 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import make_task, point_xml
+
 from recede.protocol import messages
-from recede.server.rpc import convert
-from recede.server.streaming import payloads
 from recede.server.engine.agent import Agent
 from recede.server.engine.errors import InvalidArgumentError
 from recede.server.engine.planners import IterationStats
 from recede.server.engine.state import State
 from recede.server.engine.task import Task
+from recede.server.rpc import convert
+from recede.server.streaming import payloads
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import stream_pb2 as spb
 
@@ -85,7 +85,8 @@ def test_state_fields_omit_what_is_unset():
 
 
 def test_settings_both_ways():
-    message = messages.settings_message({"agent_horizon": (1.5,), "sampling_exploration": (0.1, 0.2)})
+    message = messages.settings_message({"agent_horizon": (1.5,),
+                                         "sampling_exploration": (0.1, 0.2)})
     assert list(message["sampling_exploration"].values) == [0.1, 0.2]
     assert convert.settings_dict(message) == {"agent_horizon": [1.5],
                                            "sampling_exploration": [0.1, 0.2]}

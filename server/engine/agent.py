@@ -470,7 +470,9 @@ class Agent:
         """Current weight of each term."""
         return {t.name: float(w) for t, w in zip(self.task.spec.terms, self._config.weights)}
 
-    def set_cost_weights(self, weights: Mapping[str, float], reset_to_defaults: bool = False) -> None:
+    def set_cost_weights(
+        self, weights: Mapping[str, float], reset_to_defaults: bool = False
+    ) -> None:
         """Changes weights; with ``reset_to_defaults`` the others return to the task's defaults.
 
         Raises:

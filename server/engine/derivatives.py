@@ -13,8 +13,8 @@ Shared by the derivative-based planners (gradient descent, iLQG). Along a nomina
   batch: each perturbed knot gets its perturbed state or action and the sensor values linearised
   by ``C``/``D``, so no physics runs again;
 * cost derivatives of the total return ``J = (1/T) sum_t rho(l_t)`` per knot, with the
-  specification's gradients and Gauss-Newton Hessians, risk included (:mod:`recede.server.engine.cost`),
-  already divided by ``T``.
+  specification's gradients and Gauss-Newton Hessians, risk included
+  (:mod:`recede.server.engine.cost`), already divided by ``T``.
 
 The terminal knot's action repeats ``u_{T-2}``, so its action derivatives belong to ``u_{T-2}``;
 :func:`return_gradient` and the planners' backward passes account for that.
@@ -82,7 +82,10 @@ def check_differentiable(model: mujoco.MjModel) -> None:
 
 
 def evaluated_knots(T: int, skip: int) -> np.ndarray:
-    """Knots where transition derivatives are computed: every ``(skip+1)``-th, and ``T-2``, ``T-1``."""
+    """Knots where transition derivatives are computed.
+
+    Every ``(skip+1)``-th, and ``T-2``, ``T-1``.
+    """
     knots = set(range(0, T, skip + 1)) | {max(T - 2, 0), T - 1}
     return np.array(sorted(knots))
 

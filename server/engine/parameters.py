@@ -92,7 +92,9 @@ class CostConfig:
         weights.flags.writeable = False
         return CostConfig(weights, self.risk, self.params)
 
-    def with_parameters(self, spec: TaskSpec, changes: Mapping[str, float | int | str]) -> CostConfig:
+    def with_parameters(
+        self, spec: TaskSpec, changes: Mapping[str, float | int | str]
+    ) -> CostConfig:
         """A copy with some task parameters changed.
 
         Numeric parameters take a number inside their declared range; selections take an option
@@ -115,7 +117,9 @@ class CostConfig:
             else:
                 values[name] = _numeric_value(p, value)
         return CostConfig(
-            self.weights, self.risk, ResidualParams(values, self.params.mode, self.params.mode_index)
+            self.weights,
+            self.risk,
+            ResidualParams(values, self.params.mode, self.params.mode_index),
         )
 
     def with_mode(self, spec: TaskSpec, mode: str | int) -> CostConfig:

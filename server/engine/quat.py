@@ -35,8 +35,10 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def log(q: np.ndarray) -> np.ndarray:
-    """``(..., 3)`` rotation vectors of unit quaternions ``(..., 4)``, the shorter way round
-    (``q`` and ``-q`` are the same rotation)."""
+    """``(..., 3)`` rotation vectors of unit quaternions ``(..., 4)``, the shorter way round.
+
+    ``q`` and ``-q`` are the same rotation.
+    """
     q = np.where(q[..., :1] < 0.0, -q, q)
     v = q[..., 1:]
     s = np.linalg.norm(v, axis=-1)
@@ -46,8 +48,10 @@ def log(q: np.ndarray) -> np.ndarray:
 
 
 def sub(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
-    """``(..., 3)`` the rotation vector taking ``qb`` to ``qa`` (as ``mju_subQuat(qa, qb)``):
-    the angular velocity that, integrated for unit time from ``qb``, reaches ``qa``."""
+    """``(..., 3)`` the rotation vector taking ``qb`` to ``qa`` (as ``mju_subQuat(qa, qb)``).
+
+    It is the angular velocity that, integrated for unit time from ``qb``, reaches ``qa``.
+    """
     return log(mul(conj(qb), qa))
 
 

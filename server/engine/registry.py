@@ -50,8 +50,10 @@ def _task_classes(module: ModuleType) -> list[type[Task]]:
 
 
 def _import_file(path: Path, name: str) -> ModuleType:
-    """Imports a Python file under a private module name (its folder joins ``sys.path`` first,
-    so it may import its neighbours)."""
+    """Imports a Python file under a private module name.
+
+    Its folder joins ``sys.path`` first, so it may import its neighbours.
+    """
     spec = importlib.util.spec_from_file_location(name, path)
     if spec is None or spec.loader is None:
         raise TaskSpecError(f"{path}: not an importable Python file")
@@ -181,8 +183,10 @@ def _builtin() -> dict[str, TaskDefinition]:
 
 @lru_cache(maxsize=1)
 def _plugins() -> dict[str, TaskDefinition]:
-    """Tasks of installed distributions (entry points ``recede.tasks``); a broken one is logged
-    and skipped, so one bad plugin cannot take the server down."""
+    """Tasks of installed distributions (entry points ``recede.tasks``).
+
+    A broken one is logged and skipped, so one bad plugin cannot take the server down.
+    """
     out: dict[str, TaskDefinition] = {}
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         source = f"plugin {ep.name} = {ep.value}"

@@ -1,10 +1,11 @@
 """The iLQG backward pass: a Riccati recursion with regularisation and box-constrained actions.
 
 Given the linearised dynamics ``dx' = A dx + B du`` and the quadratic cost model along a nominal
-trajectory (:class:`~recede.server.engine.derivatives.Derivatives`), it computes per step an action change
-``k_t`` and a feedback gain ``K_t`` (``du = k_t + K_t dx``) that minimise the local model, and the
-expected change of the total return. Actions are bounded: each step solves a box QP by projected
-Newton, and a clamped action gets a zero row of feedback, since it cannot respond to the state.
+trajectory (:class:`~recede.server.engine.derivatives.Derivatives`), it computes per step an action
+change ``k_t`` and a feedback gain ``K_t`` (``du = k_t + K_t dx``) that minimise the local model,
+and the expected change of the total return. Actions are bounded: each step solves a box QP by
+projected Newton, and a clamped action gets a zero row of feedback, since it cannot respond to the
+state.
 """
 
 from __future__ import annotations

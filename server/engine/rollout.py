@@ -339,7 +339,8 @@ class RolloutEngine:
         qpos, qvel, act = np.empty((B, T, m.nq)), np.empty((B, T, m.nv)), np.empty((B, T, m.na))
         ctrl, sensors = np.empty((B, T, m.nu)), np.empty((B, T, m.nsensordata))
         for k in range(T):
-            time[:, k], qpos[:, k], qvel[:, k], act[:, k] = f["time"], f["qpos"], f["qvel"], f["act"]
+            time[:, k], qpos[:, k], qvel[:, k], act[:, k] = (
+                f["time"], f["qpos"], f["qvel"], f["act"])
             ctrl[:, k] = controller(k, qpos[:, k], qvel[:, k], act[:, k]) if k < T - 1 else (
                 ctrl[:, k - 1] if k else controller(0, qpos[:, 0], qvel[:, 0], act[:, 0]))
             f["ctrl"][:] = ctrl[:, k]

@@ -1,9 +1,10 @@
 """Settings read from MJCF ``<custom><numeric>`` elements into frozen dataclasses.
 
-A settings class is a frozen dataclass whose fields are declared with :func:`setting`. Its numerics
-are named ``<prefix>_<field>`` (``agent_horizon``, ``sampling_trajectories``). :func:`parse_settings`
-turns the numerics of one prefix into an instance, rejecting unknown names (a typo must not pass
-silently), wrong value counts and out-of-range values with an error that names the setting.
+A settings class is a frozen dataclass whose fields are declared with :func:`setting`. Its
+numerics are named ``<prefix>_<field>`` (``agent_horizon``, ``sampling_trajectories``).
+:func:`parse_settings` turns the numerics of one prefix into an instance, rejecting unknown names
+(a typo must not pass silently), wrong value counts and out-of-range values with an error that
+names the setting.
 """
 
 from __future__ import annotations

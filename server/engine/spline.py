@@ -116,8 +116,10 @@ class KnotSchedule:
         self.steps, self.lower, self.upper = steps, lower, upper
 
     def actions(self, values: np.ndarray) -> np.ndarray:
-        """``(B, T, nu)`` clamped knot actions of node values ``(B, S, nu)``; the terminal knot
-        repeats the last action (as MJPC)."""
+        """``(B, T, nu)`` clamped knot actions of node values ``(B, S, nu)``.
+
+        The terminal knot repeats the last action (as MJPC).
+        """
         out = np.empty((values.shape[0], self.steps, values.shape[2]))
         head = out[:, :-1]
         np.matmul(self.matrix, values, out=head)

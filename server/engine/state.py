@@ -1,5 +1,6 @@
-"""The engine's side of the agent's state: where its parts lie in MuJoCo's vector, and the
-validation of every state a caller sends.
+"""The engine's side of the agent's state.
+
+Where its parts lie in MuJoCo's vector, and the validation of every state a caller sends.
 
 :class:`State` itself is shared with clients (:mod:`recede.protocol.state`).
 """

@@ -1,7 +1,8 @@
-"""The state's tangent space: ``x = (dq, qvel, act)`` with ``dq`` of size ``nv``, as MuJoCo's
-``mjd_transitionFD`` uses it. Free and ball joints carry quaternions in ``qpos``, so a position
-perturbation is an integration (``mj_integratePos``), vectorised here for batches of single-dof
-perturbations.
+"""The state's tangent space.
+
+``x = (dq, qvel, act)`` with ``dq`` of size ``nv``, as MuJoCo's ``mjd_transitionFD`` uses it. Free
+and ball joints carry quaternions in ``qpos``, so a position perturbation is an integration
+(``mj_integratePos``), vectorised here for batches of single-dof perturbations.
 """
 
 from __future__ import annotations

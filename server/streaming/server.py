@@ -1,11 +1,12 @@
 """The Zenoh adapter: streams every agent's state, action, plan, traces, costs and stats.
 
 Thin by design, like the gRPC servicer: an :class:`AgentStreams` is an
-:class:`~recede.server.engine.agent.AgentListener` on one agent. After each state change it publishes
-the state and the action for it; after each planner iteration the plan, traces, costs, stats and
-the action. Every payload is a ``recede.v1`` protobuf message (``stream.proto``) with the encoding
-``application/protobuf;<message name>``. A stream is serialised only while a subscriber matches
-it (a publisher's matching status is a sub-microsecond check), so unwatched streams cost nothing.
+:class:`~recede.server.engine.agent.AgentListener` on one agent. After each state change it
+publishes the state and the action for it; after each planner iteration the plan, traces, costs,
+stats and the action. Every payload is a ``recede.v1`` protobuf message (``stream.proto``) with the
+encoding ``application/protobuf;<message name>``. A stream is serialised only while a subscriber
+matches it (a publisher's matching status is a sub-microsecond check), so unwatched streams cost
+nothing.
 
 States pushed on ``recede/<server>/<agent>/in/state`` are set like ``SetState``; a payload that
 does not decode, or whose arrays have the wrong size or non-finite values, is logged and reported
@@ -22,11 +23,6 @@ import threading
 from dataclasses import dataclass
 
 from recede.protocol import messages
-from recede.server.streaming import payloads
-from recede.server.engine.agent import Agent
-from recede.server.engine.errors import RecedeError
-from recede.server.engine.planners import IterationStats
-from recede.server.engine.state import State
 from recede.protocol.streams import (
     INPUT_STATE,
     OUTPUT_STREAMS,
@@ -37,6 +33,11 @@ from recede.protocol.streams import (
     encoding_of,
 )
 from recede.protocol.zenoh_config import SessionSettings, open_session, read_back
+from recede.server.engine.agent import Agent
+from recede.server.engine.errors import RecedeError
+from recede.server.engine.planners import IterationStats
+from recede.server.engine.state import State
+from recede.server.streaming import payloads
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import stream_pb2 as spb
 
@@ -101,12 +102,14 @@ class AgentStreams:
     # -- AgentListener ----------------------------------------------------------------------------
 
     def on_state(self, agent: Agent, state: State, sequence: int) -> None:
+        """Publishes the new state and the action for it, each only if watched."""
         if self._watched("state"):
             self._pub["state"].put(messages.state_message(state).SerializeToString())
         if self._watched("action"):
             self._put_action(state, sequence)
 
     def on_iteration(self, agent: Agent, stats: IterationStats) -> None:
+        """Hands a snapshot of the iteration's watched streams to the publishing thread."""
         # On the planning thread: only take a snapshot (the candidates' buffers are reused by
         # the next iteration) and hand it to the publishing thread, which serialises and puts
         # while the next iteration's rollouts run (they release the GIL).

@@ -41,4 +41,6 @@ class Acrobot(Task):
     def success(self, log: ClosedLoopLog) -> Success:
         distance = np.sqrt(log.term_values[:, 0] * 2.0)  # Distance is quadratic: 0.5 |r|^2
         best = float(distance.min())
-        return Success(best < _REACHED_M, f"closest tip-target distance {best:.3f} m (< {_REACHED_M})")
+        return Success(
+            best < _REACHED_M, f"closest tip-target distance {best:.3f} m (< {_REACHED_M})"
+        )

@@ -16,8 +16,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server import quat
-from recede.server import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task, quat
 
 _GOALS_FOR_SUCCESS = 3
 _AXES = np.eye(3)

@@ -3,9 +3,9 @@
 Terms (after MJPC's PickAndPlace): Reach (grasp point between the fingers minus the box),
 Bring (box minus goal position), Orientation (rotation vector from the goal orientation to the
 box's), Grasp (finger opening minus the opening wanted at this distance: open far from the box,
-closing between 6 and 3 cm), Point Down (the gripper's axis minus straight down), Posture (arm joint angles from home), Joint Vel. (the arm's joint
-velocities). Success: at the end the box is within 3 cm of the
-goal position and 30 degrees of its orientation, off the table.
+closing between 6 and 3 cm), Point Down (the gripper's axis minus straight down), Posture (arm
+joint angles from home), Joint Vel. (the arm's joint velocities). Success: at the end the box is
+within 3 cm of the goal position and 30 degrees of its orientation, off the table.
 """
 
 from __future__ import annotations
@@ -15,8 +15,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server import quat
-from recede.server import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task, quat
 
 _POSITION_TOLERANCE_M = 0.03
 _ANGLE_TOLERANCE_RAD = np.deg2rad(30.0)
@@ -50,7 +49,9 @@ class Panda(Task):
         reach = rollout.sensor(self._grasp) - box
         r[..., 0:3] = reach
         r[..., 3:6] = box - rollout.mocap_pos[..., self._goal, :]
-        r[..., 6:9] = quat.sub(rollout.sensor(self._box_quat), rollout.mocap_quat[..., self._goal, :])
+        r[..., 6:9] = quat.sub(
+            rollout.sensor(self._box_quat), rollout.mocap_quat[..., self._goal, :]
+        )
         closing = (np.linalg.norm(reach, axis=-1) - _CLOSED_AT_M) / (_CLOSE_FROM_M - _CLOSED_AT_M)
         r[..., 9] = rollout.qpos[..., self._finger] - _OPEN_M * np.clip(closing, 0.0, 1.0)
         r[..., 10:13] = rollout.sensor(self._zaxis) - (0.0, 0.0, -1.0)

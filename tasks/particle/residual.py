@@ -32,13 +32,17 @@ class Particle(Task):
     def residual(self, rollout: Rollout, params: Mapping[str, float]) -> np.ndarray:
         B, T = rollout.shape
         r = np.empty((B, T, 6))
-        r[..., 0:2] = rollout.sensor(self._position)[..., :2] - rollout.mocap_pos[..., self._goal, :2]
+        r[..., 0:2] = (
+            rollout.sensor(self._position)[..., :2] - rollout.mocap_pos[..., self._goal, :2]
+        )
         r[..., 2] = rollout.qvel[..., self._x]
         r[..., 3] = rollout.qvel[..., self._y]
         r[..., 4:6] = rollout.ctrl
         return r
 
-    def _reached(self, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray, params) -> bool:
+    def _reached(
+        self, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray, params
+    ) -> bool:
         return bool(
             np.linalg.norm(position - goal) < params["Goal tolerance"]
             and np.linalg.norm(velocity) < params["Goal speed"]

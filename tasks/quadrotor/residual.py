@@ -15,8 +15,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
-from recede.server import quat
-from recede.server import ClosedLoopLog, Rollout, Success, Task
+from recede.server import ClosedLoopLog, Rollout, Success, Task, quat
 
 _GOALS_FOR_SUCCESS = 3
 _MIN_HEIGHT_M = 0.1  # below this the quadrotor is on the floor

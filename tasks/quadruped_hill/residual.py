@@ -1,5 +1,6 @@
-"""Quadruped hill: the quadruped of ``quadruped_flat`` walks over primitive hills (ellipsoids)
-through a sequence of waypoints.
+"""Quadruped hill: the quadruped of ``quadruped_flat`` walks over hills through waypoints.
+
+The hills are primitive ellipsoids; the waypoints are visited in sequence.
 
 Terms as ``quadruped_flat`` (Upright, Height above the feet, so it follows the terrain,
 Position, Heading, Posture, Effort). Modes: Loop (the transition moves the goal to the next

@@ -24,8 +24,10 @@ class Interpolation(enum.IntEnum):
 
 
 def slopes(times: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """``(S, nu)`` finite-difference slopes of node values: one-sided at the ends, else the mean
-    of the two neighbouring segment slopes (S >= 2)."""
+    """``(S, nu)`` finite-difference slopes of node values.
+
+    One-sided at the ends, else the mean of the two neighbouring segment slopes (S >= 2).
+    """
     g = (values[1:] - values[:-1]) / (times[1:] - times[:-1])[:, None]
     m = np.empty_like(values, dtype=float)
     m[0], m[-1] = g[0], g[-1]
