@@ -247,9 +247,13 @@ def test_actions_readable_while_planning(agent):
 
 
 def test_differentiable_planning_model():
-    for planner, setting, softened in [("ilqg", None, True), ("gradient", None, True),
-                                       ("sampling", None, False), ("ilqg", 0, False),
-                                       ("sampling", 1, True)]:
+    from recede.server.engine.planners import PLANNERS
+
+    # By default a planner's own flag decides; agent_differentiable 0/1 overrides it.
+    cases = [(name, None, cls.differentiable) for name, cls in PLANNERS.items()]
+    assert {softened for _, _, softened in cases} == {True, False}
+    cases += [("ilqg", 0, False), ("sampling", 1, True)]
+    for planner, setting, softened in cases:
         settings = None if setting is None else {"agent_differentiable": setting}
         agent = Agent(make_task(point_xml()), planner=planner, settings=settings)
         assert (agent.planning_model.geom_solimp[:, 0] == 0).all() == softened, planner
@@ -655,9 +659,13 @@ def _exactly(message):
 
 
 def test_unknown_setting_message_lists_what_overrides_take():
+    from recede.server.engine.planners import settings_by_prefix
+
+    prefixes = ", ".join(f"{prefix}_*" for prefix in settings_by_prefix())
+    assert prefixes.startswith("sampling_*, gradient_*, ilqg_*")
     with pytest.raises(InvalidArgumentError, match=_exactly(
             "unknown setting 'cem_elites': overrides take agent_*, task_risk or a planner's "
-            "settings (sampling_*, gradient_*, ilqg_*)")):
+            f"settings ({prefixes})")):
         Agent(make_task(point_xml()), nthread=0, settings={"cem_elites": 3})
 
 

@@ -19,7 +19,7 @@ from recede.client import Agent
 from recede.client.agent import BestTrajectory
 from recede.server import NotFoundError, Task, task_definition, task_definitions
 from recede.server.engine.agent import Agent as EngineAgent
-from recede.server.engine.planners import settings_by_prefix
+from recede.server.engine.planners import PLANNERS, settings_by_prefix
 from recede.server.engine.spec import load_mjcf, parse_task_spec
 from recede.server.tools.serve import create_server
 
@@ -180,7 +180,7 @@ def _included_task(tmp_path, cost_sensors_last: bool) -> Task:
     return IncludedPoint(model, parse_task_spec(spec, model, settings_by_prefix()))
 
 
-@pytest.mark.parametrize("planner", ["sampling", "ilqg"])
+@pytest.mark.parametrize("planner", list(PLANNERS))
 def test_cost_sensors_after_the_models_own_plan_the_same(tmp_path, planner):
     last, first = _included_task(tmp_path, True), _included_task(tmp_path, False)
     assert last.spec.cost_sensors == slice(7, 12) and first.spec.cost_sensors == slice(0, 5)
