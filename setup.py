@@ -20,8 +20,8 @@ def package_dirs(root: Path = HERE) -> dict[str, str]:
     """``[tool.setuptools] package-dir`` of ``root/pyproject.toml``: import name -> folder."""
     if sys.version_info >= (3, 11):
         import tomllib
-    else:  # Python 3.10: setuptools vendors tomli
-        from setuptools.extern import tomli as tomllib
+    else:  # Python 3.10: tomli, a build requirement there (pyproject.toml)
+        import tomli as tomllib
     with open(root / "pyproject.toml", "rb") as f:
         return tomllib.load(f)["tool"]["setuptools"]["package-dir"]
 

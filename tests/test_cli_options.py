@@ -22,9 +22,9 @@ import pytest
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from recede.client import Agent, AgentError, start_server
-from recede.server.tools.cli import main
-from recede.server.engine.registry import load_task
 from recede.protocol.zenoh_config import free_loopback_port
+from recede.server.engine.registry import load_task
+from recede.server.tools.cli import main
 from recede.v1 import agent_pb2, agent_pb2_grpc
 
 # Deadline of a call that must be answered (s): generous, for a loaded 2-core machine.
@@ -187,9 +187,11 @@ def test_serve_max_agents_option():
 
 
 def _hold_a_worker(channel: grpc.Channel) -> tuple[threading.Event, threading.Thread]:
-    """Opens a reflection stream and keeps it open: its handler occupies one RPC worker thread
-    until the returned event is set. Returns once the server has answered on it (so the handler
-    is running), with the event and the thread feeding the stream."""
+    """Opens a reflection stream and keeps it open, occupying one RPC worker thread.
+
+    Its handler holds the thread until the returned event is set. Returns once the server has
+    answered on it (so the handler is running), with the event and the thread feeding the stream.
+    """
     release, answered = threading.Event(), threading.Event()
     request = reflection_pb2.ServerReflectionRequest(list_services="")
 

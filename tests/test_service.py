@@ -10,11 +10,11 @@ import grpc
 import numpy as np
 import pytest
 from conftest import wait_until
-from test_user_tasks import SLIDER_XML
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from test_user_tasks import SLIDER_XML
 
-from recede.server.tools.serve import SERVICE_NAME, create_server
 from recede.protocol.messages import array
+from recede.server.tools.serve import SERVICE_NAME, create_server
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
@@ -210,7 +210,8 @@ def test_health_per_agent(server, stub, cartpole):
     channel = grpc.insecure_channel(f"127.0.0.1:{server.port}")
     health = health_pb2_grpc.HealthStub(channel)
     serving = health_pb2.HealthCheckResponse.SERVING
-    assert health.Check(health_pb2.HealthCheckRequest(service=""), timeout=TIMEOUT).status == serving
+    whole = health_pb2.HealthCheckRequest(service="")
+    assert health.Check(whole, timeout=TIMEOUT).status == serving
     assert health.Check(health_pb2.HealthCheckRequest(service=SERVICE_NAME),
                         timeout=TIMEOUT).status == serving
     agent = health_pb2.HealthCheckRequest(service=f"{SERVICE_NAME}/{cartpole.agent_id}")
@@ -219,8 +220,8 @@ def test_health_per_agent(server, stub, cartpole):
 
 
 def test_recede_serve_announces_and_stops_on_sigterm():
-    proc = subprocess.Popen([sys.executable, "-m", "recede.server.tools.cli", "serve", "--port", "0",
-                             "--zenoh-port", "0"],
+    proc = subprocess.Popen([sys.executable, "-m", "recede.server.tools.cli", "serve",
+                             "--port", "0", "--zenoh-port", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
@@ -401,8 +402,8 @@ def test_update_applies_everything_or_nothing(stub):
 # added to _rpc without a row here fails test_every_mapping_of_the_adapter_has_a_row.
 
 # A user task file with two broken tasks: one that never implemented its residual (the engine's
-# NotImplementedError: UNIMPLEMENTED) and one whose residual has the wrong shape (a task bug, a
-# plain ValueError: INTERNAL).
+# NotImplementedError: UNIMPLEMENTED) and one whose residual has the wrong shape (CreateAgent
+# evaluates the residual at the home state and refuses the task: INVALID_ARGUMENT).
 BROKEN_TASKS = '''
 """Two broken user tasks on a slider: residual missing, and residual of the wrong shape."""
 
@@ -430,25 +431,23 @@ class Misshapen(Task):
 
 BROKEN_SLIDER_XML = SLIDER_XML.replace('model="slider"', 'model="status_slider"')
 
-# The status server holds its three agents plus one filler: the RESOURCE_EXHAUSTED row fills it.
-STATUS_MAX_AGENTS = 4
+# The status server holds its two agents plus one filler: the RESOURCE_EXHAUSTED row fills it.
+STATUS_MAX_AGENTS = 3
 
 
 class StatusEnv:
-    """A server of its own for the status table: a healthy agent and two broken-task agents.
+    """A server of its own for the status table: a healthy agent and a broken-task agent.
 
     Attributes:
         server: the server (its ``service`` reaches the agents behind the RPCs).
         stub: a stub on a loopback channel to it.
         healthy: id of a cartpole agent.
         unfinished: id of an agent of the task without a residual.
-        misshapen: id of an agent of the task whose residual has the wrong shape.
     """
 
-    def __init__(self, server, stub: agent_pb2_grpc.AgentStub, healthy: str, unfinished: str,
-                 misshapen: str):
+    def __init__(self, server, stub: agent_pb2_grpc.AgentStub, healthy: str, unfinished: str):
         self.server, self.stub = server, stub
-        self.healthy, self.unfinished, self.misshapen = healthy, unfinished, misshapen
+        self.healthy, self.unfinished = healthy, unfinished
 
     def agent(self, agent_id: str):
         """The engine agent behind an id (to monkeypatch where no request reaches a branch)."""
@@ -469,7 +468,7 @@ def status_env(tmp_path_factory):
         grpc.channel_ready_future(channel).result(timeout=TIMEOUT)
         stub = agent_pb2_grpc.AgentStub(channel)
         ids = [stub.CreateAgent(pb.CreateAgentRequest(task_id=t), timeout=TIMEOUT).agent_id
-               for t in ("cartpole", "status_unfinished", "status_misshapen")]
+               for t in ("cartpole", "status_unfinished")]
         yield StatusEnv(srv, stub, *ids)
     finally:
         channel.close()
@@ -566,7 +565,7 @@ def _planning_a_task_without_residual(env, monkeypatch):
 
 
 def _residual_of_the_wrong_shape(env, monkeypatch):
-    return _rejected(env.stub.PlannerStep, pb.PlannerStepRequest(agent_id=env.misshapen))
+    return _rejected(env.stub.CreateAgent, pb.CreateAgentRequest(task_id="status_misshapen"))
 
 
 def _runtime_error_in_the_engine(env, monkeypatch):
@@ -606,8 +605,8 @@ STATUS_CASES = [
      ("status_unfinished", "residual()"), _residual_not_implemented),
     ("plan_without_residual", "NotImplementedError", grpc.StatusCode.UNIMPLEMENTED,
      ("status_unfinished", "residual()"), _planning_a_task_without_residual),
-    ("residual_wrong_shape", "Exception", grpc.StatusCode.INTERNAL,
-     ("ValueError: ", "status_misshapen", "residual returned shape"), _residual_of_the_wrong_shape),
+    ("residual_wrong_shape", "InvalidArgumentError", grpc.StatusCode.INVALID_ARGUMENT,
+     ("task 'status_misshapen'", "term 'Control'", "(2, 3, 1)"), _residual_of_the_wrong_shape),
     ("runtime_error", "Exception", grpc.StatusCode.INTERNAL,
      ("RuntimeError: status table: injected engine bug",), _runtime_error_in_the_engine),
 ]
@@ -631,7 +630,7 @@ def test_every_status_code_over_a_real_request(status_env, monkeypatch, via, cod
     assert stats.iterations >= 1
     listed = {a.agent_id for a in env.stub.ListAgents(pb.ListAgentsRequest(),
                                                      timeout=TIMEOUT).agents}
-    assert listed == {env.healthy, env.unfinished, env.misshapen}
+    assert listed == {env.healthy, env.unfinished}
 
 
 def test_every_mapping_of_the_adapter_has_a_row():

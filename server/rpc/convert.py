@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-
 from recede.protocol.messages import tensor
 from recede.server.engine.errors import InvalidArgumentError
 from recede.server.engine.planners import Trajectory

@@ -1,12 +1,14 @@
-"""The gRPC adapter: ``recede.v1.Agent`` over in-process :class:`~recede.server.engine.agent.Agent` objects.
+"""The gRPC adapter: ``recede.v1.Agent`` over in-process engine agents.
 
-Thin by design: each RPC validates its agent id, converts the request (:mod:`recede.server.wire`),
-calls the agent and converts the answer. Engine errors map to status codes in one place
+Thin by design: each RPC validates its agent id, converts the request
+(:mod:`recede.server.rpc.convert`), calls the :class:`~recede.server.engine.agent.Agent` and
+converts the answer. Engine errors map to status codes in one place
 (:func:`_rpc`); an unexpected exception becomes INTERNAL and the server keeps running.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import itertools
 import logging
@@ -19,8 +21,8 @@ import grpc
 import numpy as np
 
 from recede.protocol import messages
-from recede.server.rpc import convert
 from recede.server.engine.agent import Agent
+from recede.server.engine.checks import check_residual
 from recede.server.engine.errors import (
     FailedPreconditionError,
     InvalidArgumentError,
@@ -31,6 +33,7 @@ from recede.server.engine.planners import PLANNERS, planner_class
 from recede.server.engine.registry import task_definition, task_definitions
 from recede.server.engine.settings import SettingsError, documented
 from recede.server.engine.spec import TaskSpecError
+from recede.server.rpc import convert
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
@@ -168,6 +171,8 @@ class AgentService(agent_pb2_grpc.AgentServicer):
                 task = definition.load(**{which: getattr(request.model, which)})
             except NotFoundError as e:  # the client's model lacks what the residual needs
                 raise InvalidArgumentError(f"model.{which}: {e}") from None
+        with contextlib.suppress(NotImplementedError):  # no residual yet: UNIMPLEMENTED on use
+            check_residual(task)  # a residual of the wrong shape: INVALID_ARGUMENT, naming the term
         with self._lock:
             if len(self._agents) >= self.max_agents:
                 raise ResourceExhaustedError(
@@ -371,7 +376,8 @@ class AgentService(agent_pb2_grpc.AgentServicer):
     def GetPlannerSettings(self, request, context):
         agent = self.agent(request.agent_id)
         return pb.GetPlannerSettingsResponse(
-            planner=agent.planner.name, settings=messages.settings_message(agent.planner_settings()),
+            planner=agent.planner.name,
+            settings=messages.settings_message(agent.planner_settings()),
             horizon_steps=agent.settings.horizon_steps)
 
     @_rpc

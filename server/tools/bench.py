@@ -7,7 +7,8 @@ task's success verdict, mean and final weighted cost, and the real-time factor a
 (sim time / wall time: above 1, the loop plans faster than real time). Results go to a section of
 ``BENCHMARKS.md`` (between markers, so the rest of the file stays) and to a JSON file, with the
 machine's description. A run of some tasks (``--tasks``) updates their rows and keeps the other
-tasks' rows from the JSON file of the last run.
+tasks' rows as they were (in the markdown section and in the JSON file), each with the date it
+ran on; the new rows are marked ``(new)``. Only the new rows go to stdout.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import sys
 import time
 from collections.abc import Sequence
@@ -24,9 +26,9 @@ import mujoco
 import numpy as np
 
 from recede.server.engine.agent import Agent
-from recede.server.tools.demo import ProgressBar, run_closed_loop
 from recede.server.engine.registry import task_definitions
 from recede.server.engine.rollout import available_cpus
+from recede.server.tools.demo import ProgressBar, run_closed_loop
 
 BEGIN = "<!-- recede bench tasks: begin -->"
 END = "<!-- recede bench tasks: end -->"
@@ -90,8 +92,73 @@ def bench_tasks(names: Sequence[str] | None = None, duration: float | None = Non
     return rows
 
 
-def markdown(rows: Sequence[dict], host: dict, date: str) -> list[str]:
-    """The BENCHMARKS.md section of a run."""
+COLUMNS = ("task", "planner", "control step (s)", "sim (s)", "wall (s)", "real-time factor",
+           "mean cost", "final cost", "success", "date")
+NEW = " (new)"
+
+
+def _cells(r: dict) -> list[str]:
+    """A result row's table cells, :data:`COLUMNS` but the date."""
+    verdict = "-" if r["success"] is None else ("yes" if r["success"] else "**no**")
+    return [r["task"], r["planner"], f"{r['control_timestep']:g}", f"{r['sim_time']:.2f}",
+            f"{r['wall_time']:.2f}", f"{r['realtime_factor']:.2f}", f"{r['mean_cost']:.4g}",
+            f"{r['final_cost']:.4g}", verdict]
+
+
+def _split(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def section_rows(path: Path, begin: str = BEGIN, end: str = END) -> dict[str, dict]:
+    """The rows of the task section of a markdown file as it is: task -> row.
+
+    Each row is ``{"task", "cells", "date", "reason"}``: its cells in :data:`COLUMNS` order (the
+    date apart; a column the file lacks reads "-"), the date it ran on (its own column, else the
+    section's "run on" date) and its line under "Success criteria as judged" (or None).
+    """
+    text = path.read_text() if path.exists() else ""
+    if begin not in text or end not in text:
+        return {}
+    body = text.split(begin, 1)[1].split(end, 1)[0]
+    run_on = re.search(r"run on (\d{4}-\d{2}-\d{2})", body)
+    header, rows = None, {}
+    for line in body.splitlines():
+        if not line.startswith("|") or set(line) <= set("|-: "):
+            continue
+        cells = _split(line)
+        if header is None:
+            header = cells
+            continue
+        row = dict(zip(header, cells, strict=False))  # short rows: '-'
+        if "task" not in row:
+            continue
+        row_date = row.get("date", run_on.group(1) if run_on else "-").removesuffix(NEW)
+        rows[row["task"]] = {"task": row["task"], "cells": [row.get(c, "-") for c in COLUMNS[:-1]],
+                             "date": row_date, "reason": None}
+    for line in body.splitlines():
+        task, sep, reason = line.removeprefix("- ").partition(": ")
+        if line.startswith("- ") and sep and task in rows:
+            rows[task]["reason"] = reason
+    return rows
+
+
+def markdown(rows: Sequence[dict], host: dict, date: str,
+             kept: Sequence[dict] = ()) -> list[str]:
+    """The BENCHMARKS.md section of a run.
+
+    Args:
+        rows: this run's results (:func:`bench_tasks`).
+        host: the machine (:func:`machine`).
+        date: this run's date.
+        kept: rows of earlier runs to keep (as :func:`section_rows` gives them, or results with
+            their ``date``); with any, this run's rows are marked ``(new)``.
+    """
+    mark = NEW if kept else ""
+    table = [(_cells(r), date + mark, r["reason"]) for r in rows]
+    for r in kept:
+        cells = r["cells"] if "cells" in r else _cells(r)
+        table.append((cells, r.get("date") or "-", r.get("reason")))
+    table.sort(key=lambda t: t[0][0])
     lines = [
         BEGIN,
         "## Tasks in closed loop (`recede bench tasks`)",
@@ -101,20 +168,16 @@ def markdown(rows: Sequence[dict], host: dict, date: str) -> list[str]:
         "default planner and settings (seed 0) for its demo duration, with "
         f"{rows[0]['iterations_per_step'] if rows else 1} planner iteration(s) per control step. "
         "Targets: every task meets its success criterion; "
-        f"{', '.join(SMALL_TASKS[:-1])} and {SMALL_TASKS[-1]} run faster than real time.",
+        f"{', '.join(SMALL_TASKS[:-1])} and {SMALL_TASKS[-1]} run faster than real time."
+        + (f" Rows marked `{NEW.strip()}` ran on this date and machine; the others are kept "
+           "from earlier runs, on the dates shown." if kept else ""),
         "",
-        "| task | planner | control step (s) | sim (s) | wall (s) | real-time factor | mean cost "
-        "| final cost | success |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| " + " | ".join(COLUMNS) + " |",
+        "|" + "---|" * len(COLUMNS),
     ]
-    for r in rows:
-        verdict = "-" if r["success"] is None else ("yes" if r["success"] else "**no**")
-        lines.append(
-            f"| {r['task']} | {r['planner']} | {r['control_timestep']:g} | {r['sim_time']:.2f} "
-            f"| {r['wall_time']:.2f} | {r['realtime_factor']:.2f} | {r['mean_cost']:.4g} | "
-            f"{r['final_cost']:.4g} | {verdict} |")
+    lines += ["| " + " | ".join([*cells, when]) + " |" for cells, when, _ in table]
     lines += ["", "Success criteria as judged:", ""]
-    lines += [f"- {r['task']}: {r['reason']}" for r in rows if r["reason"]]
+    lines += [f"- {cells[0]}: {reason}" for cells, _, reason in table if reason]
     lines += ["", END]
     return lines
 
@@ -125,7 +188,8 @@ def write_section(path: Path, lines: Sequence[str], begin: str = BEGIN, end: str
     Args:
         path: the markdown file (created if missing).
         lines: the section, its ``begin`` and ``end`` marker lines included.
-        begin, end: the markers that delimit the section in the file.
+        begin: the marker line that opens the section in the file.
+        end: the marker line that closes it.
     """
     text = path.read_text() if path.exists() else "# Benchmarks\n"
     section = "\n".join(lines)
@@ -156,19 +220,29 @@ def main(args) -> int:
     names = [known[n.lower()] for n in names]
     rows = bench_tasks(names or None, args.duration, args.iterations, args.seed)
     host, date = machine(), time.strftime("%Y-%m-%d")
+    for r in rows:
+        r["date"] = date
+    fresh = {r["task"] for r in rows}
+    earlier = []  # a partial run keeps the other tasks' results, each with its own date
     if names and args.json and Path(args.json).is_file():
-        # A partial run updates its tasks' rows and keeps the others' from the last run.
-        earlier = json.loads(Path(args.json).read_text()).get("tasks", [])
-        fresh = {r["task"] for r in rows}
-        rows = sorted([r for r in earlier if r["task"] not in fresh] + rows,
-                      key=lambda r: r["task"])
-    section = markdown(rows, host, date)
-    print("\n".join(section[1:-1]))
+        last = json.loads(Path(args.json).read_text())
+        earlier = [{**r, "date": r.get("date", last.get("date", "-"))}
+                   for r in last.get("tasks", []) if r["task"] not in fresh]
+    kept = {}
+    if names and args.output:
+        kept = {t: r for t, r in section_rows(Path(args.output)).items() if t not in fresh}
+    kept.update({r["task"]: r for r in earlier if r["task"] not in kept})
+    section = markdown(rows, host, date, kept=list(kept.values()))
+    table = [line for line in section if line.startswith("|")]
+    print("\n".join(table[:2] + [line for line in table[2:] if NEW in line or not kept]))
+    if kept:
+        print(f"(kept {len(kept)} row(s) of earlier runs)")
     if args.output:
         write_section(Path(args.output), section)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"machine": host, "date": date, "tasks": rows},
+        merged = sorted(earlier + rows, key=lambda r: r["task"])
+        Path(args.json).write_text(json.dumps({"machine": host, "date": date, "tasks": merged},
                                               indent=2) + "\n")
     if args.output or args.json:
         print(f"wrote {' and '.join(x for x in (args.output, args.json) if x)}", file=sys.stderr)

@@ -4,11 +4,28 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
+import traceback
 from collections.abc import Sequence
+from typing import NoReturn
 
 from recede.server.engine.errors import RecedeError
 from recede.server.engine.spec import TaskSpecError
+
+# Exit codes, the same for every command (also in `recede --help`, and the README).
+EXIT_FAILED = 1       # a task failed: its success criterion, a conformance check, not SERVING
+EXIT_USAGE = 2        # the command cannot run as asked: bad options or input, unreachable server
+EXIT_INTERRUPTED = 130  # Ctrl-C (128 + SIGINT), as shells report it
+EXIT_CODES = f"""exit codes:
+  0    done: a demo, bench or check that passed; serve and watch stopped by Ctrl-C or
+       SIGTERM (their normal end)
+  {EXIT_FAILED}    a task failed: its success criterion (demo, bench), a conformance check
+       (tasks --check), or not SERVING (health)
+  {EXIT_USAGE}    usage error: bad options or input (unknown task, malformed endpoint, port
+       in use), or a server that cannot be reached
+  {EXIT_INTERRUPTED}  interrupted (Ctrl-C) before a demo, bench or check finished
+"""
 
 
 def _parse_set(items: Sequence[str]) -> dict[str, list[float]]:
@@ -16,12 +33,18 @@ def _parse_set(items: Sequence[str]) -> dict[str, list[float]]:
     for item in items:
         name, sep, value = item.partition("=")
         if not sep:
-            raise SystemExit(f"recede: --set takes NAME=VALUE[,VALUE], got '{item}'")
+            _usage_error(f"--set takes NAME=VALUE[,VALUE], got '{item}'")
         try:
             out[name.strip()] = [float(v) for v in value.split(",")]
         except ValueError:
-            raise SystemExit(f"recede: --set {name}: values must be numbers, got '{value}'") from None
+            _usage_error(f"--set {name}: values must be numbers, got '{value}'")
     return out
+
+
+def _usage_error(message: str) -> NoReturn:
+    """Says what is wrong with the command line and exits with :data:`EXIT_USAGE`."""
+    print(f"recede: {message}", file=sys.stderr)
+    raise SystemExit(EXIT_USAGE)
 
 
 def _cmd_tasks(args: argparse.Namespace) -> int:
@@ -47,8 +70,8 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _check_tasks(args: argparse.Namespace) -> int:
-    from recede.server.tools.conformance import ConformanceError, check_task
     from recede.server.engine.registry import task_definitions
+    from recede.server.tools.conformance import ConformanceError, check_task
 
     names = args.names or sorted(task_definitions())
     failed = 0
@@ -56,12 +79,18 @@ def _check_tasks(args: argparse.Namespace) -> int:
         try:
             report = check_task(name)
         except (ConformanceError, RecedeError, TaskSpecError) as e:
-            print(f"FAIL {name}: {e}")
+            print(f"FAIL {name}: {e}", flush=True)
+            failed += 1
+            continue
+        except Exception as e:  # the task's own code failed: report it, check the next task
+            print(f"FAIL {name}: {type(e).__name__}: {e}", flush=True)
+            if args.verbose:
+                traceback.print_exc()
             failed += 1
             continue
         print(f"ok   {name}: {report.planner}, {report.terms} terms, one iteration "
-              f"{1e3 * report.iteration_seconds:.1f} ms")
-    return 1 if failed else 0
+              f"{1e3 * report.iteration_seconds:.1f} ms", flush=True)
+    return EXIT_FAILED if failed else 0
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -77,7 +106,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         # A local demo is synchronous (see the README): these would be silently ignored.
         verb = "needs" if len(remote_only) == 1 else "need"
         print(f"recede: {' and '.join(remote_only)} {verb} --server ADDRESS", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     agent = Agent(args.task, planner=args.planner, settings=_parse_set(args.set), seed=args.seed)
     with agent:
         duration = args.duration if args.duration is not None else agent.task.demo_duration
@@ -100,24 +129,41 @@ def _demo_remote(args: argparse.Namespace) -> int:
     from recede.client import Agent as RemoteAgent
     from recede.client import AgentError
     from recede.client.loop import RemotePlant
-    from recede.server.tools.demo import ProgressBar, run_closed_loop
     from recede.server.engine.registry import load_task
+    from recede.server.tools.demo import ProgressBar, run_closed_loop
 
+    if args.zenoh and not _ENDPOINT.match(args.zenoh):
+        print(f"recede: --zenoh {args.zenoh}: not a Zenoh endpoint; expected PROTOCOL/ADDRESS, "
+              "e.g. tcp/127.0.0.1:7447", file=sys.stderr)
+        return EXIT_USAGE
     task = load_task(args.task)
     try:
         client = RemoteAgent(task.name, server_address=args.server, planner=args.planner,
                              settings=_parse_set(args.set), seed=args.seed)
     except AgentError as e:
         print(f"recede: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     with client:
         streams = None
         if args.zenoh is not None or args.zenoh_config:
+            import zenoh
+
             from recede.client.bridge import ZenohPlant
 
-            streams = client.open_streams(connect=args.zenoh or None, config_file=args.zenoh_config)
+            where = (f"--zenoh-config {args.zenoh_config}" if args.zenoh_config else
+                     f"--zenoh {args.zenoh}" if args.zenoh else "--zenoh")
+            try:
+                streams = client.open_streams(connect=args.zenoh or None,
+                                              config_file=args.zenoh_config)
+            except (RuntimeError, ValueError, zenoh.ZError) as e:
+                print(f"recede: {where}: {_zenoh_words(e)}", file=sys.stderr)
+                return EXIT_USAGE
             try:
                 plant = ZenohPlant(client, task, streams, realtime=args.realtime)
+            except TimeoutError as e:  # nobody answers there: a wrong endpoint, most likely
+                streams.close()
+                print(f"recede: {where}: {e}", file=sys.stderr)
+                return EXIT_USAGE
             except BaseException:
                 streams.close()
                 raise
@@ -128,7 +174,8 @@ def _demo_remote(args: argparse.Namespace) -> int:
             mode = "background planning" if args.background else (
                 f"{args.iterations} planner iteration(s) per control step")
             if streams is not None:
-                mode = f"background planning, states and actions over Zenoh ({plant.streams.server})"
+                mode = ("background planning, states and actions over Zenoh "
+                        f"({plant.streams.server})")
             print(f"recede demo: {task.name} on {args.server} ({plant.planner.name}, {mode}) "
                   f"for {duration:g} s", file=sys.stderr)
             result = run_closed_loop(plant, duration, args.iterations,
@@ -145,6 +192,15 @@ def _demo_remote(args: argparse.Namespace) -> int:
     return _report(args, result)
 
 
+# PROTOCOL/ADDRESS[?metadata][#config], as Zenoh writes endpoints (tcp/127.0.0.1:7447).
+_ENDPOINT = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*/\S+$")
+
+
+def _zenoh_words(error: Exception) -> str:
+    """Zenoh's message without its Rust source locations (`` at /.../x.rs:12.``)."""
+    return re.sub(r" at \S+\.rs:\d+\.?", "", str(error))
+
+
 def _report(args: argparse.Namespace, result) -> int:
     from recede.server.tools.demo import format_report, plot
 
@@ -155,30 +211,43 @@ def _report(args: argparse.Namespace, result) -> int:
             f.write("\n")
     if args.plot:
         plot(result, args.plot)
-    return 0 if result.success is None or result.success.success else 1
+    return 0 if result.success is None or result.success.success else EXIT_FAILED
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from recede.server.tools.serve import serve
     from recede.protocol.zenoh_config import free_loopback_port, load_config, loopback_config
+    from recede.server.tools.serve import AddressInUseError, serve
 
+    if not 0 <= args.port <= 65535:
+        print(f"recede: --port must be in 0..65535, got {args.port}", file=sys.stderr)
+        return EXIT_USAGE
     if args.workers < 1 or args.max_agents < 1:
         print("recede: --workers and --max-agents must be >= 1", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     if args.no_zenoh and args.zenoh_config:
         print("recede: --no-zenoh and --zenoh-config exclude each other", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     if not 0 <= args.zenoh_port <= 65535:
         print(f"recede: --zenoh-port must be in 0..65535, got {args.zenoh_port}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     config = None
     if args.zenoh_config:
         config = load_config(args.zenoh_config)
     elif not args.no_zenoh:
         port = args.zenoh_port or free_loopback_port()
         config = loopback_config(listen=[f"tcp/127.0.0.1:{port}"])
-    return serve(args.host, args.port, args.workers, args.max_agents, zenoh_config=config,
-                 server_id=args.server_id)
+    try:
+        return serve(args.host, args.port, args.workers, args.max_agents, zenoh_config=config,
+                     server_id=args.server_id)
+    except AddressInUseError as e:
+        if e.transport == "gRPC":
+            hint = "choose another --port, or --port 0 for a free one"
+        elif args.zenoh_config:
+            hint = f"change the listen endpoints in {args.zenoh_config}, or use --no-zenoh"
+        else:
+            hint = "use --zenoh-port 0 (a free port) or --no-zenoh"
+        print(f"recede: {e} (another recede serve?); {hint}", file=sys.stderr)
+        return EXIT_USAGE
 
 
 def _cmd_health(args: argparse.Namespace) -> int:
@@ -193,10 +262,10 @@ def _cmd_health(args: argparse.Namespace) -> int:
         except grpc.RpcError as e:
             print(f"recede health: {args.address}: {e.code().name}: {e.details()}",
                   file=sys.stderr)
-            return 2
+            return EXIT_USAGE
     status = health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
     print(f"{args.address} {args.service or '(server)'}: {status}")
-    return 0 if reply.status == health_pb2.HealthCheckResponse.SERVING else 1
+    return 0 if reply.status == health_pb2.HealthCheckResponse.SERVING else EXIT_FAILED
 
 
 def _cmd_bench_tasks(args: argparse.Namespace) -> int:
@@ -204,7 +273,7 @@ def _cmd_bench_tasks(args: argparse.Namespace) -> int:
 
     if args.iterations < 1:
         print("recede: --iterations must be >= 1", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     return bench(args)
 
 
@@ -290,7 +359,8 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         " By default an embedded peer listens on tcp/127.0.0.1:ZENOH_PORT only, with multicast "
         "scouting and gossip off.")
     z.add_argument("--zenoh-port", type=int, default=7447,
-                   help="loopback port of the default Zenoh peer (default 7447; 0 picks a free one)")
+                   help="loopback port of the default Zenoh peer (default 7447; 0 picks a free "
+                   "one)")
     z.add_argument("--zenoh-config", metavar="FILE",
                    help="a Zenoh JSON5 config instead of the loopback default (e.g. client mode "
                    "to a router)")
@@ -368,23 +438,34 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``recede``."""
     parser = argparse.ArgumentParser(
         prog="recede", description="Receding-horizon control with MuJoCo: tasks, planners, demos, "
-        "the agent server and its streams."
+        "the agent server and its streams.", epilog=EXIT_CODES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=f"recede {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in (_add_tasks, _add_demo, _add_serve, _add_bench, _add_health, _add_watch):
         add(sub)
     return parser
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("recede")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "(not installed)"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``recede`` command."""
+    """Entry point of the ``recede`` command; returns its exit code (see :data:`EXIT_CODES`)."""
     args = build_parser().parse_args(argv)
     if getattr(args, "iterations", 1) < 1:
         print("recede: --iterations must be >= 1", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     if getattr(args, "duration", None) is not None and not args.duration > 0:
         print("recede: --duration must be > 0", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     try:
         if getattr(args, "tasks", None) and args.command != "bench":
             from recede.server.engine.registry import add_tasks
@@ -394,7 +475,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.run(args)
     except (RecedeError, TaskSpecError, RuntimeError) as e:
         print(f"recede: {e}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("recede: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

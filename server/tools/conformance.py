@@ -1,9 +1,10 @@
 """What every task must satisfy: the checks of ``recede tasks --check`` and of the test suite.
 
 :func:`check_task` builds the task's agent with its default planner and checks, in order: a
-``home`` keyframe; named joints, actuators and sensors; residuals of the declared sizes and finite
-at the home state; the total cost equal to the weighted sum of the terms; one planning iteration
-(finite return, no failed rollouts) and one plant step. Each failure says what is wrong.
+``home`` keyframe; named joints, actuators and sensors; residuals of the declared sizes (first on
+a batch of copies of the home state, :func:`recede.server.engine.checks.check_residual`) and
+finite at the home state; the total cost equal to the weighted sum of the terms; one planning
+iteration (finite return, no failed rollouts) and one plant step. Each failure says what is wrong.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import mujoco
 import numpy as np
 
 from recede.server.engine.agent import Agent
+from recede.server.engine.checks import ResidualError, check_residual
 from recede.server.engine.planners import planner_class
 from recede.server.engine.task import Task
 
@@ -66,6 +68,10 @@ def check_task(name: str, nthread: int | None = 0) -> Report:
             for i in range(count):
                 _require(bool(mujoco.mj_id2name(model, obj, i)), name,
                          f"{obj.name.removeprefix('mjOBJ_').lower()} {i} has no name")
+        try:  # the shape first: a wrong one fails every later check with a traceback
+            check_residual(task)
+        except ResidualError as e:
+            raise ConformanceError(str(e)) from None
         residuals = agent.residuals()
         _require(list(residuals) == list(task.spec.term_names), name,
                  f"residual terms {list(residuals)} differ from {list(task.spec.term_names)}")

@@ -194,6 +194,7 @@ class ProgressBar:
         self._last = -1
 
     def __call__(self, fraction: float, cost: float) -> None:
+        """Redraws the bar at ``fraction`` done (0..1) with the latest cost."""
         if not self.enabled:
             return
         filled = int(fraction * self.width)

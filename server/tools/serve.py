@@ -7,8 +7,12 @@ ephemeral loopback port and stop it themselves. With a Zenoh config, every agent
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
+import re
 import signal
+import socket
 import sys
 import threading
 from concurrent import futures
@@ -28,6 +32,53 @@ if TYPE_CHECKING:
 SERVICE_NAME = agent_pb2.DESCRIPTOR.services_by_name["Agent"].full_name
 # Models arrive inside CreateAgent: allow them up to this size (as MJPC's 40 MiB).
 MAX_MESSAGE_BYTES = 40 * 1024 * 1024
+
+
+class AddressInUseError(RuntimeError):
+    """Another process listens on an address this server was told to listen on.
+
+    Attributes:
+        transport: ``"gRPC"`` or ``"Zenoh"``.
+        address: ``host:port`` (gRPC) or the Zenoh endpoint ("" when Zenoh did not say).
+    """
+
+    def __init__(self, transport: str, address: str):
+        self.transport, self.address = transport, address
+        super().__init__(f"{transport} cannot listen on {address or 'its endpoint'}: "
+                         f"{os.strerror(errno.EADDRINUSE)}")  # "Address already in use"
+
+
+def check_address(host: str, port: int) -> None:
+    """Fails early, saying why, if gRPC could not listen on ``host:port``.
+
+    gRPC itself only says "Failed to bind"; a plain socket says why. It binds with
+    ``SO_REUSEADDR``, as gRPC does (a port in TIME_WAIT is free), and without ``SO_REUSEPORT``,
+    so a port that another process listens on is taken (gRPC would otherwise share it with
+    that process and split its clients; :func:`create_server` turns it off).
+
+    Raises:
+        AddressInUseError: something listens there already.
+        RuntimeError: the port is outside 0..65535, the host does not resolve, or none of its
+            addresses is this machine's.
+    """
+    if not 0 <= port <= 65535:
+        raise RuntimeError(f"port {port} is outside 0..65535")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as e:
+        raise RuntimeError(f"cannot bind {host}:{port}: {e.strerror}") from None
+    errors = []
+    for family, kind, proto, _, address in infos:
+        with socket.socket(family, kind, proto) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind(address)
+            except OSError as e:
+                if e.errno == errno.EADDRINUSE:
+                    raise AddressInUseError("gRPC", f"{host}:{port}") from None
+                errors.append(e)
+    if errors and len(errors) == len(infos):  # gRPC listens if any of them binds
+        raise RuntimeError(f"cannot bind {host}:{port}: {errors[0].strerror}")
 
 
 @dataclass
@@ -63,22 +114,34 @@ def create_server(host: str = "127.0.0.1", port: int = 0, workers: int = 8,
     """Builds and starts a server bound to ``host:port`` (port 0 picks a free one).
 
     Args:
+        host: the address to bind (a name or an IP address).
+        port: the port (0: a free one).
+        workers: RPC worker threads.
+        max_agents: agents the server may hold at once.
+        nthread: rollout threads per agent (None chooses by timing).
         zenoh_config: a ``zenoh.Config`` to stream agents with
             (:mod:`recede.protocol.zenoh_config`); None: no streaming.
         server_id: the ``<server>`` chunk of stream keys (default: the host name).
 
     Raises:
+        AddressInUseError: another process listens on the gRPC address or a Zenoh endpoint.
         RuntimeError: the address cannot be bound, or the Zenoh session cannot open.
     """
+    check_address(host, port)  # before Zenoh opens: a taken gRPC port fails first, and clearly
     streams = None
     if zenoh_config is not None:
-        from recede.server.streaming.server import StreamServer
         from recede.protocol.streams import default_server_id
+        from recede.server.streaming.server import StreamServer
 
         try:
             streams = StreamServer(zenoh_config, server_id or default_server_id())
         except ValueError as e:
             raise RuntimeError(str(e)) from None
+        except RuntimeError as e:  # Zenoh's own words, with its Rust source locations
+            if "Address already in use" in str(e):
+                endpoint = re.search(r"bound to (\S+?):? \[", str(e))
+                raise AddressInUseError("Zenoh", endpoint.group(1) if endpoint else "") from None
+            raise RuntimeError(re.sub(r" at \S+\.rs:\d+\.?", "", str(e))) from None
     try:
         return _start(host, port, workers, max_agents, nthread, streams)
     except BaseException:
@@ -116,14 +179,21 @@ def _start(host, port, workers, max_agents, nthread, streams) -> Server:
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="recede-rpc"),
         options=[("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-                 ("grpc.max_send_message_length", MAX_MESSAGE_BYTES)],
+                 ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+                 # gRPC turns SO_REUSEPORT on by default: a second server on a taken port would
+                 # bind it too, silently, and the kernel would split the clients between them.
+                 ("grpc.so_reuseport", 0)],
     )
     agent_pb2_grpc.add_AgentServicer_to_server(service, server)
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(
         (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
-    bound = server.add_insecure_port(f"{host}:{port}")
+    try:
+        bound = server.add_insecure_port(f"{host}:{port}")
+    except RuntimeError:  # gRPC says only "Failed to bind"; taken since check_address?
+        bound = 0
     if bound == 0:
+        check_address(host, port)  # raises, saying why, if a plain socket cannot bind it either
         raise RuntimeError(f"cannot bind {host}:{port}")
     server.start()
     for name in ("", SERVICE_NAME):
