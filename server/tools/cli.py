@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import re
 import sys
@@ -128,9 +129,9 @@ def _demo_remote(args: argparse.Namespace) -> int:
 
     from recede.client import Agent as RemoteAgent
     from recede.client import AgentError
-    from recede.client.loop import RemotePlant
     from recede.server.engine.registry import load_task
     from recede.server.tools.demo import ProgressBar, run_closed_loop
+    from recede.server.tools.live import TransportError, remote_plant
 
     if args.zenoh and not _ENDPOINT.match(args.zenoh):
         print(f"recede: --zenoh {args.zenoh}: not a Zenoh endpoint; expected PROTOCOL/ADDRESS, "
@@ -143,48 +144,28 @@ def _demo_remote(args: argparse.Namespace) -> int:
     except AgentError as e:
         print(f"recede: {e}", file=sys.stderr)
         return EXIT_USAGE
-    with client:
-        streams = None
-        if args.zenoh is not None or args.zenoh_config:
-            import zenoh
-
-            from recede.client.bridge import ZenohPlant
-
-            where = (f"--zenoh-config {args.zenoh_config}" if args.zenoh_config else
-                     f"--zenoh {args.zenoh}" if args.zenoh else "--zenoh")
-            try:
-                streams = client.open_streams(connect=args.zenoh or None,
-                                              config_file=args.zenoh_config)
-            except (RuntimeError, ValueError, zenoh.ZError) as e:
-                print(f"recede: {where}: {_zenoh_words(e)}", file=sys.stderr)
-                return EXIT_USAGE
-            try:
-                plant = ZenohPlant(client, task, streams, realtime=args.realtime)
-            except TimeoutError as e:  # nobody answers there: a wrong endpoint, most likely
-                streams.close()
-                print(f"recede: {where}: {e}", file=sys.stderr)
-                return EXIT_USAGE
-            except BaseException:
-                streams.close()
-                raise
-        else:
-            plant = RemotePlant(client, task, background=args.background, realtime=args.realtime)
+    with client, contextlib.ExitStack() as stack:
+        zenoh = args.zenoh is not None or bool(args.zenoh_config)
         try:
-            duration = args.duration if args.duration is not None else task.demo_duration
-            mode = "background planning" if args.background else (
-                f"{args.iterations} planner iteration(s) per control step")
-            if streams is not None:
-                mode = ("background planning, states and actions over Zenoh "
-                        f"({plant.streams.server})")
-            print(f"recede demo: {task.name} on {args.server} ({plant.planner.name}, {mode}) "
-                  f"for {duration:g} s", file=sys.stderr)
-            result = run_closed_loop(plant, duration, args.iterations,
-                                     progress=ProgressBar(label=f"{task.name} "))
-        finally:
-            plant.close()
-            if streams is not None:
-                streams.close()
-        if streams is not None and plant.round_trips:
+            plant = stack.enter_context(remote_plant(
+                client, task, zenoh=zenoh, connect=args.zenoh or None,
+                config_file=args.zenoh_config, background=args.background,
+                realtime=args.realtime))
+        except TransportError as e:
+            print(f"recede: {_zenoh_words(e)}", file=sys.stderr)
+            return EXIT_USAGE
+        duration = args.duration if args.duration is not None else task.demo_duration
+        mode = "background planning" if args.background else (
+            f"{args.iterations} planner iteration(s) per control step")
+        if zenoh:
+            mode = ("background planning, states and actions over Zenoh "
+                    f"({plant.streams.server})")
+        print(f"recede demo: {task.name} on {args.server} ({plant.planner.name}, {mode}) "
+              f"for {duration:g} s", file=sys.stderr)
+        result = run_closed_loop(plant, duration, args.iterations,
+                                 progress=ProgressBar(label=f"{task.name} "))
+        stack.close()  # the plant and its session, before the report
+        if zenoh and plant.round_trips:
             trips = np.asarray(plant.round_trips) * 1e3
             print(f"zenoh state-in to action-out: p50 {np.percentile(trips, 50):.2f} ms, "
                   f"p99 {np.percentile(trips, 99):.2f} ms over {len(trips)} steps",
@@ -275,6 +256,12 @@ def _cmd_bench_tasks(args: argparse.Namespace) -> int:
         print("recede: --iterations must be >= 1", file=sys.stderr)
         return EXIT_USAGE
     return bench(args)
+
+
+def _cmd_bench_live(args: argparse.Namespace) -> int:
+    from recede.server.tools.live import main as bench_live
+
+    return bench_live(args)
 
 
 def _cmd_watch(args: argparse.Namespace) -> int:
@@ -371,7 +358,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     """``recede bench``: the benchmarks (``bench tasks``)."""
-    p = sub.add_parser("bench", help="benchmarks (see 'recede bench tasks --help')",
+    p = sub.add_parser("bench", help="benchmarks ('recede bench tasks --help', 'bench live')",
                        description="Benchmarks of the installed recede.")
     bench = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
     q = bench.add_parser(
@@ -394,6 +381,32 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--json", default="benchmarks/results/tasks.json",
                    help="JSON results (default benchmarks/results/tasks.json; '' to skip)")
     q.set_defaults(run=_cmd_bench_tasks)
+    lv = bench.add_parser(
+        "live",
+        help="every task in wall-clock real time through the service, over gRPC and Zenoh",
+        description="For each task, start a 'recede serve' subprocess on this machine and run a "
+        "local plant from its home keyframe paced to the wall clock, with the server planning "
+        "in the background: once over gRPC (as 'recede demo --background --realtime') and once "
+        "over Zenoh (as 'recede demo --zenoh --realtime'). Per run: success (the task's "
+        "criterion), real-time factor, planner iterations per second and per control step, the "
+        "age of the applied plan (p50/p99), round trips and states sent per physics step, "
+        "server CPU. Writes a section of BENCHMARKS.md and a JSON "
+        "file; a subset replaces its rows and keeps the others. Exits 1 if a run fails.",
+    )
+    lv.add_argument("--tasks", nargs="+", default=[], metavar="NAME_OR_PATH",
+                    help="tasks to run (default: all); a path loads the user's tasks from it, "
+                    "here and on the server")
+    lv.add_argument("--transport", choices=("grpc", "zenoh", "both"), default="both",
+                    help="which loop to run (default both)")
+    lv.add_argument("--duration", type=float,
+                    help="sim seconds per run (default: the task's demo duration)")
+    lv.add_argument("--seed", type=int, default=0, help="the agents' random seed (default 0)")
+    lv.add_argument("--output", default="BENCHMARKS.md",
+                    help="markdown file whose live section is replaced (default BENCHMARKS.md; "
+                    "'' to skip)")
+    lv.add_argument("--json", default="benchmarks/results/live.json",
+                    help="JSON results (default benchmarks/results/live.json; '' to skip)")
+    lv.set_defaults(run=_cmd_bench_live)
 
 
 def _add_health(sub: argparse._SubParsersAction) -> None:
