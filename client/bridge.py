@@ -1,9 +1,17 @@
 """A closed-loop bridge over Zenoh: a local simulation that streams its state and applies actions.
 
 :class:`ZenohPlant` is what a simulator or robot does without gRPC in the loop: at every physics
-step it publishes its state on ``recede/<server>/<agent>/in/state``, waits for the action the
-server publishes for that state on ``.../action`` and applies it. The server plans in the
-background all along. gRPC is used once, to create the agent and start planning.
+step it publishes its physics on ``recede/<server>/<agent>/in/state``, applies the action the
+server publishes on ``.../action`` and adopts the task state (goals, resets) from the server's
+post-transition state on ``.../state``. The server plans in the background all along. gRPC is
+used once, to create the agent and start planning (and for :meth:`~RemotePlant.set_state`).
+
+Ownership is :mod:`recede.client.loop`'s: the plant sends only ``time``, ``qpos``, ``qvel`` and
+``act``; the server's transition owns ``mocap_pos``, ``mocap_quat`` and ``userdata``, and the plant
+adopts them, with any reset, from the ``state`` sample answering a state it sent (matched by
+time, in the order sent: see :class:`~recede.client.loop.Answers`). Waiting (the default), each
+step waits for both answers to its state; in real time the plant never waits and adopts the
+newest answer that has arrived, a few steps late.
 
 It offers what :func:`recede.server.tools.demo.run_closed_loop` drives (like
 :class:`recede.client.loop.RemotePlant`), so ``recede demo TASK --server ADDRESS --zenoh``
@@ -37,9 +45,16 @@ class ZenohPlant(RemotePlant):
         task: the task, built locally.
         streams: a Zenoh session on the agent's server (``client.open_streams()``).
         realtime: pace the loop to wall-clock time; the action is then the latest one received
-            rather than waited for, as a robot's control loop would use it.
-        timeout: seconds a step waits for the action answering its state.
+            rather than waited for, as a robot's control loop would use it, and the task state
+            the latest answer received.
+        timeout: seconds a step waits for the action (and state) answering its state.
+
+    Attributes:
+        round_trips: seconds from publishing a state to its action's arrival, per waited step.
+        awaited: states whose answer the plant waited for (round trips over Zenoh).
     """
+
+    transport = "zenoh"
 
     def __init__(self, client: RemoteAgent, task: Task, streams: Streams,
                  realtime: bool = False, timeout: float = ACTION_TIMEOUT):
@@ -50,6 +65,7 @@ class ZenohPlant(RemotePlant):
         self._states = streams.subscribe(self._agent_id, "state", latest=True)
         self._action = np.zeros(task.model.nu)
         self.round_trips: list[float] = []
+        self.awaited = 0
         streams.wait_for_input(self._agent_id, timeout)
         super().__init__(client, task, background=True, realtime=realtime)
 
@@ -60,41 +76,60 @@ class ZenohPlant(RemotePlant):
         """The last action received."""
         return self._action
 
+    def _publish(self) -> float:
+        """Publishes the plant's physics; returns when (``perf_counter``)."""
+        d = self.data
+        self.answers.sent(d)
+        sent = _time.perf_counter()
+        self.streams.publish_state(self._agent_id, state_message(
+            d.time, qpos=d.qpos, qvel=d.qvel, act=d.act))
+        self.states_sent += 1
+        return sent
+
+    def _adopt_arrived(self) -> None:
+        """Adopts the newest answer that has arrived, if it is current (never waits)."""
+        try:
+            answer = self._states.get(timeout=0.0)
+        except TimeoutError:
+            return
+        self.answers.adopt(answer, self.data)
+
     def _exchange(self) -> np.ndarray:
         """Publishes the state and returns the action for it."""
         d = self.data
-        sent = _time.perf_counter()
-        self.streams.publish_state(self._agent_id, state_message(
-            d.time, qpos=d.qpos, qvel=d.qvel, act=d.act, mocap_pos=d.mocap_pos,
-            mocap_quat=d.mocap_quat, userdata=d.userdata))
         if self.realtime:  # never wait: use whatever arrived last
+            self._adopt_arrived()
+            self._publish()
             try:
                 return self._actions.get(timeout=0.0).action
             except TimeoutError:
                 return self._action
+        time = float(d.time)
+        sent = self._publish()
         end = sent + self.timeout
         while True:
-            left = end - _time.perf_counter()
-            try:
-                sample = self._actions.get(timeout=max(left, 0.0), newer_than=sent)
-            except TimeoutError:
-                raise RuntimeError(
-                    f"no action for t = {d.time:.4f} s on {self._actions.key} within "
-                    f"{self.timeout:g} s (is the server planning, and its Zenoh reachable?)"
-                ) from None
-            if sample.time == d.time:
+            sample = self._wait(self._actions, end, time, sent)
+            if sample.time == time:
                 self.round_trips.append(_time.perf_counter() - sent)
-                self._adopt_goals(d.time)
+                self.awaited += 1
+                break
+        # The server publishes its post-transition state just before the action for it.
+        while True:
+            answer = self._wait(self._states, end, time, sent)
+            self.answers.adopt(answer, d)
+            if answer.time == time:
                 return sample.action
 
-    def _adopt_goals(self, time: float) -> None:
-        # The server's transition may have moved goals (mocap, userdata) or reset the state.
+    def _wait(self, subscription, end: float, time: float, sent: float):
+        """The next sample received after ``sent``, by ``end``, or an error naming ``time``."""
         try:
-            state = self._states.get(timeout=0.0)
+            return subscription.get(timeout=max(end - _time.perf_counter(), 0.0),
+                                    newer_than=sent)
         except TimeoutError:
-            return
-        if state.time == time and state.qpos.size == self.data.qpos.size:
-            state.to_data(self.data)
+            raise RuntimeError(
+                f"no answer for t = {time:.4f} s on {subscription.key} within "
+                f"{self.timeout:g} s (is the server planning, and its Zenoh reachable?)"
+            ) from None
 
     def step(self):
         """One physics step with the action the server sent for the current state."""
@@ -103,6 +138,10 @@ class ZenohPlant(RemotePlant):
         mujoco.mj_step(self.model, self.data)
         self._pace()
         return self.state
+
+    def traffic(self) -> dict[str, int]:
+        """What the plant has sent: gRPC calls and awaited Zenoh answers are round trips."""
+        return {"round_trips": self.calls + self.awaited, "states_sent": self.states_sent}
 
     def close(self) -> None:
         """Stops background planning and the subscriptions."""

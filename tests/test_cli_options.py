@@ -100,6 +100,11 @@ def test_demo_iterations_option(tmp_path, capsys):
     assert "3 planner iteration(s) every" in capsys.readouterr().err
     assert one["iterations_per_step"] == 1 and three["iterations_per_step"] == 3
     assert three["iterations"] == 3 * one["iterations"] > 0
+    # A local run's summary is what it always was: no remote section.
+    assert set(one) == {"task", "planner", "sim_time", "wall_time", "planning_time",
+                        "realtime_factor", "iterations", "iterations_per_step",
+                        "control_timestep", "physics_steps_per_control", "mean_cost",
+                        "final_cost", "terms", "success", "success_reason"}
     # More planning per control step changes the run (same seed, same plant).
     assert three["final_cost"] != one["final_cost"]
     assert main(["demo", "particle", "--iterations", "0"]) == 2
@@ -113,6 +118,15 @@ def test_demo_realtime_option(server, tmp_path):
     assert data["sim_time"] == pytest.approx(TOO_SHORT_S)
     # A behaviour check, not a speed target: paced, the loop never runs ahead of the wall clock.
     assert data["realtime_factor"] <= 1.0 + REALTIME_SLACK, data
+    # The summary says what the server ran and what the plant asked, per control step: one
+    # SetState, one PlannerStep, one GetAction per physics step and one for the log.
+    remote = data["remote"]
+    assert remote["realtime"] and not remote["background"] and remote["transport"] == "grpc"
+    assert data["iterations"] == remote["server_iterations"] == round(
+        TOO_SHORT_S / data["control_timestep"])
+    steps = data["physics_steps_per_control"]
+    assert remote["round_trips_per_control_step"] == pytest.approx(
+        3 + steps + 1 / remote["server_iterations"])
 
 
 def _peer_config(path: Path, connect: str) -> Path:
@@ -132,12 +146,23 @@ def test_demo_zenoh_config_option(tmp_path):
     proc, address = start_server("--zenoh-port", str(port), "--server-id", "cfg")
     try:
         config = _peer_config(tmp_path / "peer.json5", f"tcp/127.0.0.1:{port}")
+        summary = tmp_path / "zenoh.json"
         out = subprocess.run(CLI + ["demo", "particle", "--server", address, "--zenoh-config",
-                                    str(config), "--duration", str(TOO_SHORT_S)],
+                                    str(config), "--duration", str(TOO_SHORT_S),
+                                    "--json", str(summary)],
                              capture_output=True, text=True, timeout=120)
         assert out.returncode == 1, out.stderr  # ran over Zenoh, failed its criterion
         assert "states and actions over Zenoh (cfg)" in out.stderr
         assert "zenoh state-in to action-out: p50" in out.stderr
+        # The server planned in the background: the summary says so and counts its iterations;
+        # the plant published one state per physics step and waited for each one's action.
+        data = json.loads(summary.read_text())
+        remote = data["remote"]
+        assert data["iterations_per_step"] is None and remote["transport"] == "zenoh"
+        assert data["iterations"] == remote["server_iterations"] > 0
+        assert remote["states_per_physics_step"] == remote["round_trips_per_physics_step"] == 1
+        assert "planner iteration(s) per control step" not in out.stdout
+        assert "the server plans in the background" in out.stdout
         # The file is what configures the session: a broken one is refused.
         bad = tmp_path / "bad.json5"
         bad.write_text('{ mode: "sideways" }')

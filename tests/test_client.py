@@ -170,6 +170,52 @@ def test_remote_closed_loop_demo(address, tmp_path, capsys, background):
     assert "on 127.0.0.1" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("background", [False, True])
+def test_remote_summary_reports_what_the_server_ran(address, background):
+    # A remote run's summary counts the server's iterations (its PlannerStats before and after)
+    # and the plant's gRPC calls, not the iterations asked for.
+    from recede.client.loop import RemotePlant
+    from recede.server.engine.registry import load_task
+    from recede.server.tools.demo import format_report, run_closed_loop
+
+    with Agent("cartpole", server_address=address, seed=1) as client:
+        client.planner_step(3)  # iterations before the run are not the run's
+        plant = RemotePlant(client, load_task("cartpole"), background=background)
+        try:
+            before = client.planner_stats().iterations
+            result = run_closed_loop(plant, 0.05, iterations_per_step=2)
+        finally:
+            plant.close()  # stops background planning: the count below is final
+        after = client.planner_stats().iterations
+    remote, substeps = result.remote, result.physics_steps_per_control
+    nsteps = round(result.sim_time / result.control_timestep)
+    assert (nsteps, substeps) == (5, 5)
+    assert result.iterations == remote.server_iterations
+    if background:
+        assert result.iterations_per_step is None
+        assert 0 < remote.server_iterations <= after - before
+        per_control = 1 + substeps  # SetState; GetAction per physics step
+    else:
+        assert result.iterations_per_step == 2
+        assert remote.server_iterations == after - before == 2 * nsteps
+        per_control = 2 + substeps  # SetState, PlannerStep; GetAction per physics step
+    # The loop's record() reads the action too: once per control step and once at the end.
+    assert remote.round_trips == nsteps * (per_control + 1) + 1
+    assert remote.states_sent == nsteps
+    assert remote.round_trips_per_control_step == pytest.approx(remote.round_trips / nsteps)
+    assert remote.round_trips_per_physics_step == pytest.approx(
+        remote.round_trips / (nsteps * substeps))
+    assert remote.iterations_per_control_step == pytest.approx(remote.server_iterations / nsteps)
+    assert remote.iterations_per_second == pytest.approx(
+        remote.server_iterations / result.wall_time)
+    assert (remote.transport, remote.background, remote.realtime) == ("grpc", background, False)
+    report = format_report(result)
+    assert ("planner iteration(s) per control step" in report) is not background
+    assert f"iterations        {remote.server_iterations:10d}  (run by the server" in report
+    assert f"round trips       {remote.round_trips:10d}" in report
+    assert result.to_json()["remote"] == remote.to_json()
+
+
 def _home(task: str):
     """The task's ``home`` keyframe, read from its MJCF here (the oracle for Reset)."""
     from recede.server.engine.registry import task_definition

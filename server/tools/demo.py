@@ -7,6 +7,11 @@ of iterations (``iterations``, default 1) from the current state; then the plant
 policy at the current time (and running the task's transition). The run is synchronous: sim time
 does not advance while the planner thinks, so results do not depend on the machine's speed, and
 the real-time factor (sim time / wall time) says how fast the loop would have to run.
+
+A plant under a remote agent (:class:`recede.client.loop.RemotePlant`, or the Zenoh plant) runs
+the same loop, but the server plans: its summary (:class:`RemoteSummary`) reports the iterations
+the server actually ran (from its planner statistics before and after the run), per second and
+per control step, and the plant's round trips, rather than the iterations asked for.
 """
 
 from __future__ import annotations
@@ -25,6 +30,43 @@ from recede.server.engine.task import ClosedLoopLog, Success
 
 
 @dataclass(frozen=True)
+class RemoteSummary:
+    """What a run under a remote agent cost: the server's planning and the plant's traffic.
+
+    Attributes:
+        transport: ``"grpc"`` or ``"zenoh"``.
+        background: the server planned continuously (not per control step).
+        realtime: the plant was paced to the wall clock.
+        server_iterations: planner iterations the server ran during the run (its planner
+            statistics' ``iterations`` after the run less before).
+        iterations_per_second: ``server_iterations`` per second of wall time.
+        iterations_per_control_step: ``server_iterations`` per control step.
+        round_trips: requests the plant waited on an answer for (gRPC calls; over Zenoh, states
+            whose action it waited for).
+        round_trips_per_physics_step: ``round_trips`` per physics step.
+        round_trips_per_control_step: ``round_trips`` per control step.
+        states_sent: states the plant sent (``SetState`` calls, or Zenoh publications).
+        states_per_physics_step: ``states_sent`` per physics step.
+    """
+
+    transport: str
+    background: bool
+    realtime: bool
+    server_iterations: int
+    iterations_per_second: float
+    iterations_per_control_step: float
+    round_trips: int
+    round_trips_per_physics_step: float
+    round_trips_per_control_step: float
+    states_sent: int
+    states_per_physics_step: float
+
+    def to_json(self) -> dict:
+        """The summary as plain JSON types."""
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
 class DemoResult:
     """The outcome of a closed-loop run.
 
@@ -33,10 +75,12 @@ class DemoResult:
         planner: planner name.
         sim_time: simulated duration (s).
         wall_time: wall-clock duration (s).
-        planning_time: wall time spent in planner iterations (s).
+        planning_time: wall time spent in planner iterations (s); for a remote plant, waiting
+            on its ``planner_step`` (sending the state, and planning unless in the background).
         realtime_factor: ``sim_time / wall_time``.
-        iterations: planner iterations run.
-        iterations_per_step: iterations per control step.
+        iterations: planner iterations run (for a remote plant: those the server ran).
+        iterations_per_step: iterations asked for per control step (None when the server
+            plans in the background: see ``remote``).
         control_timestep: length of a control step (s).
         physics_steps_per_control: plant steps per control step.
         term_names: cost-term names.
@@ -48,6 +92,8 @@ class DemoResult:
         final_cost: weighted stage cost at the end.
         success: the task's verdict (None if it has no criterion).
         log: the per-control-step record.
+        remote: for a plant under a remote agent, what the server planned and the traffic
+            (None for a local run).
     """
 
     task: str
@@ -57,7 +103,7 @@ class DemoResult:
     planning_time: float
     realtime_factor: float
     iterations: int
-    iterations_per_step: int
+    iterations_per_step: int | None
     control_timestep: float
     physics_steps_per_control: int
     term_names: tuple[str, ...]
@@ -69,10 +115,11 @@ class DemoResult:
     final_cost: float
     success: Success | None
     log: ClosedLoopLog = field(repr=False)
+    remote: RemoteSummary | None = None
 
     def to_json(self) -> dict:
         """The summary as plain JSON types (no per-step log)."""
-        return {
+        out = {
             "task": self.task,
             "planner": self.planner,
             "sim_time": self.sim_time,
@@ -92,6 +139,9 @@ class DemoResult:
             "success": None if self.success is None else bool(self.success.success),
             "success_reason": None if self.success is None else self.success.reason,
         }
+        if self.remote is not None:
+            out["remote"] = self.remote.to_json()
+        return out
 
 
 def run_closed_loop(
@@ -104,7 +154,8 @@ def run_closed_loop(
 
     Args:
         agent: the agent (its plant state is advanced), or a local plant under a remote agent
-            (:class:`recede.client.loop.RemotePlant`).
+            (:class:`recede.client.loop.RemotePlant`: one with ``traffic()`` and
+            ``server_iterations()``, whose summary then says what the server ran).
         duration: simulated seconds.
         iterations_per_step: planner iterations per control step.
         progress: called as ``progress(fraction_done, current_cost)`` after each control step.
@@ -139,6 +190,9 @@ def run_closed_loop(
         rows["cost"].append(float(np.dot(agent.config.weights, row)))
         rows["mode"].append(agent.config.params.mode_index)
 
+    remote = callable(getattr(agent, "traffic", None))
+    if remote:  # read before the clock starts: these calls are not the loop's
+        iterations_before, traffic_before = agent.server_iterations(), agent.traffic()
     start = _time.perf_counter()
     planning = 0.0
     for k in range(nsteps):
@@ -152,6 +206,12 @@ def run_closed_loop(
             progress((k + 1) / nsteps, rows["cost"][-1])
     record()
     wall = _time.perf_counter() - start
+    summary = None
+    iterations = nsteps * iterations_per_step
+    if remote:
+        summary = _remote_summary(agent, wall, nsteps, substeps, iterations_before,
+                                  traffic_before)
+        iterations = summary.server_iterations
 
     log = ClosedLoopLog(**{k: np.array(v) for k, v in rows.items()},
                         parameters=dict(agent.config.params))
@@ -165,8 +225,8 @@ def run_closed_loop(
         wall_time=wall,
         planning_time=planning,
         realtime_factor=sim_time / wall if wall > 0 else math.inf,
-        iterations=nsteps * iterations_per_step,
-        iterations_per_step=iterations_per_step,
+        iterations=iterations,
+        iterations_per_step=None if remote and agent.background else iterations_per_step,
         control_timestep=substeps * model.opt.timestep,
         physics_steps_per_control=substeps,
         term_names=tuple(t.name for t in terms),
@@ -181,6 +241,30 @@ def run_closed_loop(
         final_cost=float(log.cost[-1]),
         success=agent.task.success(log),
         log=log,
+        remote=summary,
+    )
+
+
+def _remote_summary(plant, wall: float, nsteps: int, substeps: int, iterations_before: int,
+                    traffic_before: dict[str, int]) -> RemoteSummary:
+    """What the server ran and the plant sent during a run (counts after less before)."""
+    iterations = plant.server_iterations() - iterations_before
+    traffic = plant.traffic()
+    trips = traffic["round_trips"] - traffic_before["round_trips"]
+    states = traffic["states_sent"] - traffic_before["states_sent"]
+    physics_steps = nsteps * substeps
+    return RemoteSummary(
+        transport=plant.transport,
+        background=bool(plant.background),
+        realtime=bool(plant.realtime),
+        server_iterations=iterations,
+        iterations_per_second=iterations / wall if wall > 0 else math.inf,
+        iterations_per_control_step=iterations / nsteps,
+        round_trips=trips,
+        round_trips_per_physics_step=trips / physics_steps,
+        round_trips_per_control_step=trips / nsteps,
+        states_sent=states,
+        states_per_physics_step=states / physics_steps,
     )
 
 
@@ -211,15 +295,44 @@ class ProgressBar:
 
 def format_report(result: DemoResult) -> str:
     """A person-readable table of a closed-loop run."""
+    remote = result.remote
+    steps = (f"control step of {result.control_timestep:g} s "
+             f"({result.physics_steps_per_control} physics steps)")
+    if remote is not None and remote.background:
+        interleaving = f"interleaving: the server plans in the background; one {steps}"
+    else:
+        interleaving = (f"interleaving: {result.iterations_per_step} planner iteration(s) per "
+                        f"{steps}")
+    if remote is None:
+        waited = f"  (planning {result.planning_time:.3f} s)"
+    elif remote.transport == "zenoh":  # planner_step sends nothing: the steps stream states
+        waited = ""
+    elif remote.background:
+        waited = f"  (sending states {result.planning_time:.3f} s)"
+    else:
+        waited = f"  (sending states and planning {result.planning_time:.3f} s)"
     lines = [
         f"task {result.task}   planner {result.planner}",
-        f"interleaving: {result.iterations_per_step} planner iteration(s) per control step of "
-        f"{result.control_timestep:g} s ({result.physics_steps_per_control} physics steps)",
+        interleaving,
         "",
         f"  sim time          {result.sim_time:10.3f} s",
-        f"  wall time         {result.wall_time:10.3f} s  (planning {result.planning_time:.3f} s)",
+        f"  wall time         {result.wall_time:10.3f} s{waited}",
         f"  real-time factor  {result.realtime_factor:10.2f} x",
         f"  iterations        {result.iterations:10d}",
+    ]
+    if remote is not None:
+        lines[-1] += (f"  (run by the server: {remote.iterations_per_second:.1f}/s, "
+                      f"{remote.iterations_per_control_step:.2f} per control step)")
+        waits = "gRPC calls" if remote.transport == "grpc" else "awaited answers, gRPC calls"
+        lines += [
+            f"  round trips       {remote.round_trips:10d}  "
+            f"({remote.round_trips_per_physics_step:.2f} per physics step, "
+            f"{remote.round_trips_per_control_step:.2f} per control step: {waits})",
+            f"  states sent       {remote.states_sent:10d}  "
+            f"({remote.states_per_physics_step:.2f} per physics step, over "
+            f"{'gRPC' if remote.transport == 'grpc' else 'Zenoh'})",
+        ]
+    lines += [
         "",
         f"  {'term':<16}{'mean cost':>12}{'final cost':>12}",
     ]
