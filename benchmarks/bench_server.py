@@ -2,7 +2,12 @@
 
 1. ``SetState`` + ``GetAction`` round trips on loopback against a ``recede serve`` subprocess,
    idle and while the agent plans in the background; p50 and p99. Targets: p50 <= 0.3 ms and
-   p99 <= 2 ms idle, p99 <= 5 ms while planning.
+   p99 <= 2 ms idle, p99 <= 5 ms while planning. Beside them, state to action in one call
+   (``SetState`` with ``return_action``) and the transport's floor (one empty RPC), idle in
+   alternating blocks so that machine noise hits the three alike, and while planning; then
+   ``GetPolicy`` and the plant's own evaluation of the policy (``Policy.action``, no network)
+   for the sampling (spline) and iLQG (feedback) policies. Targets (issue 12): one call p50
+   <= 1 ms and p99 <= 3 ms idle; a policy evaluation <= 50 us.
 2. ``PlannerStep`` over gRPC against the same iteration in process (same task and settings).
    Target: at most 1 ms of overhead.
 3. The server's resident memory idle, with 1 and with 20 cartpole agents. Targets: at most
@@ -11,6 +16,9 @@
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
 import time
 from pathlib import Path
 
@@ -40,6 +48,54 @@ def _round_trips(agent: RemoteAgent, n: int) -> np.ndarray:
     return out
 
 
+def _one_call(agent: RemoteAgent, n: int) -> np.ndarray:
+    qpos, qvel = np.array([0.0, 3.0]), np.zeros(2)
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        agent.set_state(qpos=qpos, qvel=qvel, return_action=True)
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+def _empty(agent: RemoteAgent, n: int) -> np.ndarray:
+    # The floor: one RPC that does nothing (no agent, no numpy).
+    request = pb.ListAgentsRequest()
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        agent._stub.ListAgents(request, timeout=30)
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+def _alternating(agent: RemoteAgent, n: int, blocks: int = 4) -> dict[str, np.ndarray]:
+    """The idle cases in alternating blocks: two calls, one call, the empty RPC."""
+    cases = {"two": _round_trips, "one": _one_call, "empty": _empty}
+    out: dict[str, list] = {name: [] for name in cases}
+    for _ in range(blocks):
+        for name, run in cases.items():
+            out[name].append(run(agent, max(1, n // blocks)))
+    return {name: np.concatenate(parts) for name, parts in out.items()}
+
+
+def _policy_times(agent: RemoteAgent, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """GetPolicy round trips, and the plant's evaluations of the policy at its state."""
+    fetch = np.empty(max(1, n // 10))
+    for i in range(len(fetch)):
+        t0 = time.perf_counter()
+        policy = agent.get_policy()
+        fetch[i] = time.perf_counter() - t0
+    state = agent.get_state()
+    evaluate = np.empty(n)
+    for i in range(n):
+        t = state.time + 1e-4 * i
+        t0 = time.perf_counter()
+        policy.action(t, state)
+        evaluate[i] = time.perf_counter() - t0
+    return fetch, evaluate
+
+
 def bench_server(quick: bool = False) -> dict:
     """Runs the three measurements against a fresh server subprocess."""
     n = 300 if quick else 2000
@@ -52,18 +108,22 @@ def bench_server(quick: bool = False) -> dict:
             agent.planner_step()
             one_mb = _rss_mb(process.pid)
             _round_trips(agent, 50)  # warm up
-            idle = _round_trips(agent, n)
-            empty = np.empty(n)  # the floor: one RPC that does nothing (no agent, no numpy)
-            request = pb.ListAgentsRequest()
-            for i in range(n):
-                t0 = time.perf_counter()
-                agent._stub.ListAgents(request, timeout=30)
-                empty[i] = time.perf_counter() - t0
+            _one_call(agent, 50)
+            idle_cases = _alternating(agent, n)
+            idle, one_idle, empty = idle_cases["two"], idle_cases["one"], idle_cases["empty"]
             agent.start_planning()
             time.sleep(0.2)
             busy = _round_trips(agent, n)
+            one_busy = _one_call(agent, n)
             rate = agent.planner_stats().iterations_per_second
             agent.stop_planning()
+            policy = {}
+            policy["spline"] = _policy_times(agent, n)
+            agent.set_planner("ilqg")
+            agent.planner_step()
+            policy["feedback"] = _policy_times(agent, n)
+            agent.set_planner("sampling")
+            agent.planner_step()
             remote = []
             for _ in range(n // 10):
                 t0 = time.perf_counter()
@@ -86,9 +146,18 @@ def bench_server(quick: bool = False) -> dict:
         process.terminate()
         process.wait(timeout=10)
     ms = 1e3
+    for kind, (fetch, evaluate) in policy.items():
+        results[f"get_policy_{kind}_p50_ms"] = ms * float(np.percentile(fetch, 50))
+        results[f"get_policy_{kind}_p99_ms"] = ms * float(np.percentile(fetch, 99))
+        results[f"policy_action_{kind}_p50_us"] = 1e6 * float(np.percentile(evaluate, 50))
+        results[f"policy_action_{kind}_p99_us"] = 1e6 * float(np.percentile(evaluate, 99))
     results.update({
         "empty_rpc_p50_ms": ms * float(np.percentile(empty, 50)),
         "empty_rpc_p99_ms": ms * float(np.percentile(empty, 99)),
+        "one_call_idle_p50_ms": ms * float(np.percentile(one_idle, 50)),
+        "one_call_idle_p99_ms": ms * float(np.percentile(one_idle, 99)),
+        "one_call_planning_p50_ms": ms * float(np.percentile(one_busy, 50)),
+        "one_call_planning_p99_ms": ms * float(np.percentile(one_busy, 99)),
         "round_trip_idle_p50_ms": ms * float(np.percentile(idle, 50)),
         "round_trip_idle_p99_ms": ms * float(np.percentile(idle, 99)),
         "round_trip_planning_p50_ms": ms * float(np.percentile(busy, 50)),
@@ -121,6 +190,16 @@ def markdown(r: dict) -> list[str]:
         f"{r['round_trip_idle_p99_ms']:.3f} |",
         f"| SetState + GetAction, background planning: p50 / p99 (ms) | "
         f"{r['round_trip_planning_p50_ms']:.3f} / {r['round_trip_planning_p99_ms']:.3f} |",
+        f"| state to action in one call (SetState, return_action), idle: p50 / p99 (ms) | "
+        f"{r['one_call_idle_p50_ms']:.3f} / {r['one_call_idle_p99_ms']:.3f} |",
+        f"| state to action in one call, background planning: p50 / p99 (ms) | "
+        f"{r['one_call_planning_p50_ms']:.3f} / {r['one_call_planning_p99_ms']:.3f} |",
+        f"| GetPolicy, spline (sampling) / feedback (iLQG): p50 / p99 (ms) | "
+        f"{r['get_policy_spline_p50_ms']:.3f} / {r['get_policy_spline_p99_ms']:.3f}, "
+        f"{r['get_policy_feedback_p50_ms']:.3f} / {r['get_policy_feedback_p99_ms']:.3f} |",
+        f"| Policy.action at the plant (no network), spline / feedback: p50 / p99 (us) | "
+        f"{r['policy_action_spline_p50_us']:.1f} / {r['policy_action_spline_p99_us']:.1f}, "
+        f"{r['policy_action_feedback_p50_us']:.1f} / {r['policy_action_feedback_p99_us']:.1f} |",
         f"| background planning rate (iterations/s) | {r['background_iterations_per_second']:.0f}"
         " |",
         f"| PlannerStep over gRPC / in process (ms) | {r['planner_step_remote_ms']:.3f} / "
@@ -129,7 +208,24 @@ def markdown(r: dict) -> list[str]:
         f"{r['rss_one_agent_mb']:.0f} / {r['rss_twenty_agents_mb']:.0f} "
         f"({r['rss_per_agent_mb']:.1f} per agent) |",
         "",
-        f"{r['round_trips']} round trips per case; each agent runs one iteration before "
-        "memory is read.",
+        f"{r['round_trips']} round trips per case (the idle empty RPC, two-call and one-call "
+        "cases in 4 alternating blocks); each agent runs one iteration before memory is read.",
         "",
     ]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats (smoke run)")
+    parser.add_argument("--json", default=None, help="also write the results here")
+    args = parser.parse_args()
+    results = bench_server(quick=args.quick)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    print("\n".join(markdown(results)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

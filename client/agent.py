@@ -25,13 +25,24 @@ from typing import TYPE_CHECKING, Any
 import grpc
 import numpy as np
 
-from recede.protocol.messages import array, parameter_message, settings_message, state_message
+from recede.protocol.messages import (
+    array,
+    parameter_message,
+    policy_from_message,
+    settings_message,
+    state_message,
+)
+from recede.protocol.policy import PublishedPolicy
 from recede.protocol.state import State
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
 if TYPE_CHECKING:
     import mujoco
+
+#: What :meth:`Agent.get_policy` and the ``policy`` stream return: the server's policy, evaluable
+#: here (``action(time, state=None)``, ``iteration``, ``published``).
+Policy = PublishedPolicy
 
 DEFAULT_TIMEOUT = 30.0  # seconds per call
 # Seconds to wait for the server at ``server_address`` to answer before raising UNAVAILABLE: a
@@ -328,8 +339,25 @@ class Agent(contextlib.AbstractContextManager):
     # -- state, actions, planning ---------------------------------------------------------------
 
     def set_state(self, *, time=None, qpos=None, qvel=None, act=None, mocap_pos=None,
-                  mocap_quat=None, userdata=None) -> State:
-        """Sets any part of the state (then the server runs ``mj_forward`` and the transition)."""
+                  mocap_quat=None, userdata=None,
+                  return_action: bool = False) -> State | tuple[State, np.ndarray]:
+        """Sets any part of the state (then the server runs ``mj_forward`` and the transition).
+
+        Args:
+            time: s.
+            qpos: ``(nq,)``.
+            qvel: ``(nv,)``.
+            act: ``(na,)``.
+            mocap_pos: ``(nmocap, 3)``.
+            mocap_quat: ``(nmocap, 4)``.
+            userdata: ``(nuserdata,)``.
+            return_action: also return the action for the new state, in the same round trip
+                (exactly what :meth:`get_action` would return right after).
+
+        Returns:
+            The new state (after the task's transition); with ``return_action``,
+            ``(state, action)``.
+        """
         message = pb.State()
         if time is not None:
             message.time = float(time)
@@ -338,8 +366,10 @@ class Agent(contextlib.AbstractContextManager):
                             ("userdata", userdata)):
             if value is not None:
                 getattr(message, name).extend(np.asarray(value, dtype=float).ravel().tolist())
-        response = self._call("SetState", pb.SetStateRequest(agent_id=self.agent_id,
-                                                             state=message))
+        response = self._call("SetState", pb.SetStateRequest(
+            agent_id=self.agent_id, state=message, return_action=return_action))
+        if return_action:
+            return _state(response.state), np.asarray(response.action)
         return _state(response.state)
 
     def get_state(self) -> State:
@@ -356,6 +386,20 @@ class Agent(contextlib.AbstractContextManager):
         if time is not None:
             request.time = float(time)
         return np.asarray(self._call("GetAction", request).action)
+
+    def get_policy(self, use_previous_policy: bool = False) -> Policy:
+        """The agent's current policy, to evaluate here without a round trip per action.
+
+        ``policy.action(time, state)`` returns what :meth:`get_action` would for that time and
+        state (``state`` None: the nominal action, as ``nominal_action=True``); ``iteration``
+        and ``published`` (server wall clock, s) say how old it is.
+
+        Args:
+            use_previous_policy: the policy before the last iteration.
+        """
+        response = self._call("GetPolicy", pb.GetPolicyRequest(
+            agent_id=self.agent_id, use_previous_policy=use_previous_policy))
+        return policy_from_message(response.policy)
 
     def planner_step(self, iterations: int = 1, deadline_seconds: float = 0.0) -> PlannerStats:
         """Runs planner iterations (or iterates until ``deadline_seconds`` of wall time)."""

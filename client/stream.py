@@ -3,6 +3,8 @@
     with Streams(connect="tcp/127.0.0.1:7447") as streams:
         plans = streams.subscribe("cartpole-1", "plan")        # latest value
         plan = plans.get(timeout=5.0)                           # a Plan: plan.states (T, n)
+        policy = streams.subscribe("cartpole-1", "policy").get(timeout=5.0)
+        action = policy.action(time, state)                     # as GetAction, no round trip
         for stats in streams.subscribe("cartpole-1", "stats", latest=False):   # every sample
             print(stats.iterations, stats.best_return)
 
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recede.protocol.messages import array
+from recede.protocol.messages import array, policy_from_message
 from recede.protocol.state import State
 from recede.protocol.streams import INPUT_STATE, OUTPUT_STREAMS, ROOT, encoding_of, stream_of
 from recede.protocol.zenoh_config import client_config, open_session
@@ -147,9 +149,13 @@ def decode(stream: str, payload: bytes):
     """Decodes one stream's payload into its dataclass.
 
     Args:
-        stream: ``state``, ``action``, ``plan``, ``traces``, ``costs``, ``stats``, ``status`` or
-            ``in/state``.
+        stream: ``state``, ``action``, ``plan``, ``policy``, ``traces``, ``costs``, ``stats``,
+            ``status`` or ``in/state``.
         payload: the sample's bytes.
+
+    Returns:
+        The stream's dataclass; for ``policy`` a :class:`recede.client.agent.Policy`, evaluable
+        (``action(time, state)``), as ``Agent.get_policy`` returns it.
 
     Raises:
         KeyError: an unknown stream.
@@ -163,6 +169,8 @@ def decode(stream: str, payload: bytes):
         m = spb.Plan.FromString(payload)
         return Plan(m.iteration, array(m.times), array(m.states), array(m.actions),
                     m.total_return)
+    if stream == "policy":
+        return policy_from_message(pb.Policy.FromString(payload))
     if stream == "traces":
         m = spb.Traces.FromString(payload)
         return Traces(m.iteration, tuple(m.names), array(m.best), array(m.candidates))
@@ -302,13 +310,14 @@ class Streams(contextlib.AbstractContextManager):
         Args:
             agent: agent id, or ``*``.
             stream: see ``OUTPUT_STREAMS``; ``*`` for all of them.
-            latest: keep only the newest sample; default True for state and plan, else False.
+            latest: keep only the newest sample; default True for state, plan and policy, else
+                False.
             depth: queue length when not ``latest``.
             callback: called with each :class:`Received` (on a Zenoh thread) instead of queueing.
             with_meta: yield :class:`Received` (with stream and agent) instead of messages.
         """
         if latest is None:
-            latest = stream in ("state", "plan")
+            latest = stream in ("state", "plan", "policy")
         sub = Subscription(self.session, self.key(agent, stream), latest=latest, depth=depth,
                            callback=callback, with_meta=with_meta)
         self._subscriptions.append(sub)

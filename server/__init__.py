@@ -21,7 +21,7 @@ import importlib
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from recede.server.engine import quat
+    from recede.protocol import quat
     from recede.server.engine.agent import Agent
     from recede.server.engine.errors import (
         FailedPreconditionError,
@@ -79,7 +79,7 @@ __all__ = [
 def __getattr__(name: str) -> object:
     """Imports an engine name on first use (PEP 562)."""
     if name == "quat":
-        return importlib.import_module("recede.server.engine.quat")
+        return importlib.import_module("recede.protocol.quat")
     if name in _EXPORTS:
         return getattr(importlib.import_module(f"recede.server.engine.{_EXPORTS[name]}"), name)
     raise AttributeError(f"module 'recede.server' has no attribute '{name}'")

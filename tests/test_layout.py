@@ -21,7 +21,8 @@ ROOT = Path(__file__).resolve().parent.parent
 # Subpackage folder -> the recede packages its modules may import (besides itself).
 ALLOWED = {
     "proto/recede/protocol": {"recede.v1"},
-    "server/engine": {"recede.protocol.state", "recede.protocol.policy", "recede.tasks"},
+    "server/engine": {"recede.protocol.state", "recede.protocol.policy", "recede.protocol.quat",
+                      "recede.tasks"},
     "server/rpc": {"recede.v1", "recede.protocol", "recede.server.engine"},
     "server/streaming": {"recede.v1", "recede.protocol", "recede.server.engine"},
     "server/tools": {"recede.v1", "recede.protocol", "recede.server", "recede.client"},

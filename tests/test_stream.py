@@ -129,6 +129,30 @@ def test_state_in_gives_actions_out(remote):
         assert agent.get_state().time == pytest.approx(1.04)
 
 
+def test_the_policy_stream_follows_background_planning(remote):
+    # A plant evaluates the streamed policy itself: one sample per iteration, newer and newer,
+    # stamped with the server's wall clock; the last one acts as GetAction does.
+    with Agent("cartpole", server_address=remote.address, planner="ilqg") as agent, \
+            Streams(remote.endpoint, server="test") as streams:
+        policies = streams.subscribe(agent.agent_id, "policy", latest=False)
+        agent.set_state(qpos=[0.0, 3.0], qvel=[0.0, 0.0])
+        agent.start_planning()
+        try:
+            received = [policies.get(timeout=DEADLINE) for _ in range(5)]
+        finally:
+            agent.stop_planning()
+        iterations = [p.iteration for p in received]
+        assert iterations == sorted(iterations) and len(set(iterations)) == 5
+        assert all(p.kind == "feedback" and 0 <= p.age() < DEADLINE for p in received)
+        last = agent.get_policy()
+        while received[-1].iteration < last.iteration:
+            received.append(policies.get(timeout=DEADLINE))
+        state = agent.set_state(qpos=[0.05, 2.9], qvel=[0.1, -0.2])
+        for t in (state.time, state.time + 0.3):
+            np.testing.assert_allclose(received[-1].action(t, state), agent.get_action(time=t),
+                                       atol=1e-12, rtol=0)
+
+
 def test_bad_input_is_rejected_and_the_state_kept(remote):
     with Agent("cartpole", server_address=remote.address) as agent, \
             Streams(remote.endpoint, server="test") as streams:

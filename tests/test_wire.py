@@ -251,3 +251,25 @@ def test_describe_agent_fields_that_differ_from_defaults():
         assert list(term.params) == [0.1]
         state = messages.state_message(agent.state)
         assert list(state.act) == [0.0]
+
+
+def test_policy_payload_and_response_are_exactly_the_message():
+    # The stream's payload and GetPolicy's response carry the same Policy, field for field, and
+    # decode (client.stream.decode) to a policy that acts as the engine's.
+    from recede.client.stream import decode
+
+    with Agent(make_task(point_xml()), planner="ilqg", nthread=0) as agent:
+        agent.planner_step(2)
+        policy = agent.planner.policy
+        payload = payloads.policy_payload(policy, 2, 1.5)
+        response = convert.policy_response(policy, 2, 1.5)
+        assert _canonical(pb.Policy.FromString(payload)) == _canonical(response.policy)
+        assert _canonical(response.policy) == _canonical(messages.policy_message(policy, 2, 1.5))
+        assert response.policy.kind == pb.Policy.FEEDBACK and response.policy.iteration == 2
+        decoded = decode("policy", payload)
+        assert (decoded.iteration, decoded.published) == (2, 1.5)
+        state = agent.set_state(qpos=[0.1, -0.05], qvel=[0.3, 0.2])
+        for t in (state.time - 1.0, state.time, state.time + 0.2, state.time + 9.0):
+            np.testing.assert_array_equal(decoded.action(t, state), agent.get_action(time=t))
+    with pytest.raises(NotImplementedError, match="has no recede.v1.Policy message"):
+        convert.policy_response(object(), 0, 0.0)

@@ -2,14 +2,14 @@
 
 The array and state conversions that clients use too live in :mod:`recede.protocol.messages`;
 this module holds what only the server converts: requests into engine arguments, and plans,
-statistics and agent descriptions into responses.
+policies, statistics and agent descriptions into responses.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 
-from recede.protocol.messages import tensor
+from recede.protocol.messages import policy_bytes, tensor
 from recede.server.engine.errors import InvalidArgumentError
 from recede.server.engine.planners import Trajectory
 from recede.server.engine.spec import SelectionParameter
@@ -43,6 +43,16 @@ def trajectory_message(traj: Trajectory | None) -> pb.GetBestTrajectoryResponse:
         actions=tensor(traj.actions), costs=tensor(traj.costs), traces=tensor(traj.traces),
         total_return=traj.total_return,
     )
+
+
+def policy_response(policy, iteration: int, published: float) -> pb.GetPolicyResponse:
+    """A GetPolicyResponse of an engine policy (arrays serialised as packed bytes, then parsed).
+
+    Raises:
+        NotImplementedError: the policy has no message (UNIMPLEMENTED).
+    """
+    return pb.GetPolicyResponse(policy=pb.Policy.FromString(
+        policy_bytes(policy, iteration, published)))
 
 
 def describe_agent(agent_id: str, agent, stream_key: str = "") -> pb.CreateAgentResponse:

@@ -56,6 +56,58 @@ class ResourceExhaustedError(Exception):
     """The server holds as many agents as it may."""
 
 
+class PolicyClock:
+    """Which iteration published each of an agent's recent policies, and when (for GetPolicy).
+
+    An :class:`~recede.server.engine.agent.AgentListener`: after every planner iteration it notes
+    the planner's policy, if new, with the iteration and the wall-clock time. A policy that no
+    iteration published (the initial one after a reset or a planner change) is iteration 0,
+    published at 0.
+    """
+
+    _KEEP = 8  # policies remembered: the current and previous ones, with room for slow readers
+
+    def __init__(self) -> None:
+        self._recent: tuple = ()  # (policy, iteration, published), newest first
+        self._noted = threading.Condition()
+
+    def on_state(self, agent: Agent, state, sequence: int) -> None:
+        """Nothing: a state change publishes no policy."""
+
+    def on_iteration(self, agent: Agent, stats) -> None:
+        """Notes the policy the iteration left published, if it is new."""
+        planner = agent.planner
+        policy = planner.policy
+        if policy is planner.previous_policy:  # nothing published since the planner restarted
+            return
+        with self._noted:
+            if not self._recent or self._recent[0][0] is not policy:
+                self._recent = ((policy, stats.iteration, time.time()),) + self._recent[
+                    :self._KEEP - 1]
+            self._noted.notify_all()
+
+    def _find(self, policy) -> tuple[int, float] | None:
+        for noted, iteration, published in self._recent:
+            if noted is policy:
+                return iteration, published
+        return None
+
+    def provenance(self, planner, policy, timeout: float = 1.0) -> tuple[int, float]:
+        """``(iteration, published)`` of ``policy``, read from ``planner`` just before.
+
+        A policy published by an iteration whose listeners have not run yet (the microseconds
+        between the two) is waited for, up to ``timeout`` s.
+        """
+        found = self._find(policy)
+        if found is None and policy is planner.previous_policy:
+            found = self._find(policy) or (0, 0.0)  # never published (or noted since)
+        if found is None:
+            with self._noted:
+                self._noted.wait_for(lambda: self._find(policy) is not None, timeout)
+            found = self._find(policy)
+        return found if found is not None else (0, 0.0)
+
+
 def _call(method: Callable, self, request, context):
     """Runs one RPC handler, mapping engine errors to gRPC status codes.
 
@@ -131,6 +183,7 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         self._nthread = nthread
         self._agents: dict[str, Agent] = {}
         self._stream_keys: dict[str, str] = {}
+        self._clocks: dict[str, PolicyClock] = {}
         self._lock = threading.Lock()
         self._ids = itertools.count(1)
         self._on_change = on_change or (lambda agent_id, agent: "")
@@ -152,6 +205,7 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         """Closes every agent."""
         with self._lock:
             agents, self._agents = list(self._agents.items()), {}
+            self._clocks = {}
         for agent_id, agent in agents:
             self._on_change(agent_id, None)
             agent.close()
@@ -181,14 +235,18 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         agent = Agent(task, planner=request.planner or None,
                       settings=convert.settings_dict(request.settings), seed=request.seed,
                       nthread=self._nthread)
+        clock = PolicyClock()
+        agent.add_listener(clock)  # before the streams': it notes a policy before they see it
         with self._lock:
             agent_id = f"{task.name}-{next(self._ids)}"
             self._agents[agent_id] = agent
+            self._clocks[agent_id] = clock
         try:
             key = self._on_change(agent_id, agent)
         except Exception:
             with self._lock:
                 self._agents.pop(agent_id, None)
+                self._clocks.pop(agent_id, None)
             agent.close()
             raise
         with self._lock:
@@ -210,6 +268,7 @@ class AgentService(agent_pb2_grpc.AgentServicer):
             if self._agents.pop(request.agent_id, None) is None:
                 raise NotFoundError("agent", request.agent_id, self._agents)
             self._stream_keys.pop(request.agent_id, None)
+            self._clocks.pop(request.agent_id, None)
         self._on_change(request.agent_id, None)
         agent.close()
         return pb.CloseAgentResponse()
@@ -255,7 +314,12 @@ class AgentService(agent_pb2_grpc.AgentServicer):
     def SetState(self, request, context):
         agent = self.agent(request.agent_id)
         state = agent.set_state(**messages.state_fields(request.state))
-        return pb.SetStateResponse(state=messages.state_message(state))
+        response = pb.SetStateResponse(state=messages.state_message(state))
+        if request.return_action:
+            # GetAction's answer (no options) at this very state, even if another request sets
+            # a state in between: the policy at the state's time, with its feedback.
+            response.action.extend(agent.planner.policy.action(state.time, state).tolist())
+        return response
 
     @_rpc
     def GetAction(self, request, context):
@@ -267,6 +331,16 @@ class AgentService(agent_pb2_grpc.AgentServicer):
             use_previous_policy=request.use_previous_policy,
         )
         return pb.GetActionResponse(action=action.tolist())
+
+    @_rpc
+    def GetPolicy(self, request, context):
+        agent = self.agent(request.agent_id)
+        with self._lock:
+            clock = self._clocks.get(request.agent_id) or PolicyClock()
+        planner = agent.planner
+        policy = planner.previous_policy if request.use_previous_policy else planner.policy
+        iteration, published = clock.provenance(planner, policy)
+        return convert.policy_response(policy, iteration, published)
 
     @_rpc
     def PlannerStep(self, request, context):

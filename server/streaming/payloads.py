@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from recede.protocol.messages import serialize
+from recede.protocol.messages import policy_bytes, serialize
 from recede.server.engine.planners import Trajectory
 from recede.v1 import stream_pb2 as spb
 
@@ -13,6 +13,15 @@ def action_payload(time: float, action: np.ndarray, sequence: int, iteration: in
     """A serialised ActionSample: the action for the state at ``time``."""
     return spb.ActionSample(time=time, action=action.tolist(), sequence=sequence,
                             iteration=iteration).SerializeToString()
+
+
+def policy_payload(policy, iteration: int, published: float) -> bytes:
+    """A serialised Policy: everything GetAction evaluates, with its provenance.
+
+    Raises:
+        NotImplementedError: a kind of policy that has no message.
+    """
+    return policy_bytes(policy, iteration, published)
 
 
 def plan_payload(traj: Trajectory, iteration: int) -> bytes:

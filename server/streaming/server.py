@@ -1,12 +1,13 @@
-"""The Zenoh adapter: streams every agent's state, action, plan, traces, costs and stats.
+"""The Zenoh adapter: streams every agent's state, action, plan, policy, traces, costs and stats.
 
 Thin by design, like the gRPC servicer: an :class:`AgentStreams` is an
 :class:`~recede.server.engine.agent.AgentListener` on one agent. After each state change it
-publishes the state and the action for it; after each planner iteration the plan, traces, costs,
-stats and the action. Every payload is a ``recede.v1`` protobuf message (``stream.proto``) with the
-encoding ``application/protobuf;<message name>``. A stream is serialised only while a subscriber
-matches it (a publisher's matching status is a sub-microsecond check), so unwatched streams cost
-nothing.
+publishes the state and the action for it; after each planner iteration the plan, the policy
+(everything GetAction evaluates, with the iteration that published it and when, so a plant can
+evaluate it itself), traces, costs, stats and the action. Every payload is a ``recede.v1``
+protobuf message (``stream.proto``) with the encoding ``application/protobuf;<message name>``.
+A stream is serialised only while a subscriber matches it (a publisher's matching status is a
+sub-microsecond check), so unwatched streams cost nothing.
 
 States pushed on ``recede/<server>/<agent>/in/state`` are set like ``SetState``; a payload that
 does not decode, or whose arrays have the wrong size or non-finite values, is logged and reported
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass
 
 from recede.protocol import messages
@@ -44,7 +46,7 @@ from recede.v1 import stream_pb2 as spb
 log = logging.getLogger("recede.server")
 
 # Streams published after a planner iteration (by the publishing thread).
-_ITERATION_STREAMS = ("plan", "traces", "costs", "stats", "action")
+_ITERATION_STREAMS = ("plan", "policy", "traces", "costs", "stats", "action")
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,7 @@ class _Snapshot:
     candidates: object  # (K, T, ntrace, 3) copy, or None when traces are unwatched
     weights: object
     rate: float
+    policy: tuple | None = None  # (policy, iteration, published) when the policy is watched
 
 
 class AgentStreams:
@@ -87,6 +90,9 @@ class AgentStreams:
                 express=fast,
             )
         self._closed = False
+        # The published policy, the iteration that published it and when (wall clock).
+        self._policy: tuple = (None, 0, 0.0)
+        self._unsendable = False  # a policy without a message was reported
         self._pending: _Snapshot | None = None
         self._wake = threading.Condition()
         self._thread = threading.Thread(target=self._publish_loop, name=f"recede-publish-{key}",
@@ -113,12 +119,18 @@ class AgentStreams:
         # On the planning thread: only take a snapshot (the candidates' buffers are reused by
         # the next iteration) and hand it to the publishing thread, which serialises and puts
         # while the next iteration's rollouts run (they release the GIL).
+        planner = agent.planner
+        policy = planner.policy
+        if policy is not self._policy[0]:  # a new policy (noted even while unwatched)
+            self._policy = ((policy, 0, 0.0) if policy is planner.previous_policy  # unplanned
+                            else (policy, stats.iteration, time.time()))
         watched = {name for name in _ITERATION_STREAMS if self._watched(name)}
         if not watched:
             return
         candidates = agent.planner.candidate_traces() if "traces" in watched else None
         snapshot = _Snapshot(watched, stats, agent.best_trajectory(), candidates,
-                             agent.config.weights, agent.iterations_per_second)
+                             agent.config.weights, agent.iterations_per_second,
+                             self._policy if "policy" in watched else None)
         with self._wake:
             self._pending = snapshot  # latest value: a slower publisher skips iterations
             self._wake.notify()
@@ -138,6 +150,13 @@ class AgentStreams:
 
     def _publish(self, snap: _Snapshot) -> None:
         traj, iteration, pub = snap.trajectory, snap.stats.iteration, self._pub
+        if snap.policy is not None:
+            try:
+                pub["policy"].put(payloads.policy_payload(*snap.policy))
+            except NotImplementedError as e:  # a plugin planner's own kind of policy
+                if not self._unsendable:
+                    self._unsendable = True
+                    log.warning("%s/policy: not streamed: %s", self.key, e)
         if traj is not None:
             if "plan" in snap.watched:
                 pub["plan"].put(payloads.plan_payload(traj, iteration))

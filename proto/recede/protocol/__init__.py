@@ -2,7 +2,7 @@
 
 ``state`` is the State record, ``messages`` the conversions between arrays and messages,
 ``streams`` the Zenoh key scheme and each stream's message type and encoding, ``zenoh_config``
-safe Zenoh sessions, ``policy`` the evaluation of a published plan. Nothing here imports the
-planning engine or MuJoCo; ``state`` and ``policy`` import numpy only, so the engine uses them
-without loading protobuf.
+safe Zenoh sessions, ``policy`` the evaluation of a published plan, ``quat`` vectorised
+quaternions. Nothing here imports the planning engine or MuJoCo; ``state``, ``policy`` and
+``quat`` import numpy only, so the engine uses them without loading protobuf.
 """

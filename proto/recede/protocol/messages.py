@@ -13,6 +13,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from recede.protocol.policy import (
+    FeedbackPolicy,
+    Interpolation,
+    JointLayout,
+    PublishedPolicy,
+    SplinePolicy,
+)
 from recede.v1 import agent_pb2 as pb
 
 if TYPE_CHECKING:
@@ -124,3 +131,95 @@ def serialize(message, **tensors: np.ndarray) -> bytes:
         parts.append(_varint(fields[name].number << 3 | 2) + _varint(len(body)) + body)
     return b"".join(parts)
 
+
+# -- policies (agent.proto's Policy, also the ``policy`` stream) ----------------------------------
+
+
+def policy_bytes(policy: SplinePolicy | FeedbackPolicy, iteration: int = 0,
+                 published: float = 0.0) -> bytes:
+    """The serialised :class:`Policy` message of a policy, fast (arrays as packed bytes).
+
+    Args:
+        policy: a published policy (the engine's planners publish these two kinds).
+        iteration: the planner iteration that published it (0: none).
+        published: server wall-clock time of the publication (s, Unix time; 0: none).
+
+    Raises:
+        NotImplementedError: a policy of another kind (a plugin planner's own), which has no
+            message.
+    """
+    if isinstance(policy, FeedbackPolicy):
+        nominal, layout = policy.nominal, policy.layout
+        head = pb.Policy(
+            kind=pb.Policy.FEEDBACK, interpolation=int(nominal.kind),
+            layout=pb.JointLayout(nq=layout.nq, nv=layout.nv,
+                                  quaternion_qpos=layout.quaternions.tolist(),
+                                  quaternion_dof=layout.quaternion_dofs.tolist()),
+            feedback_scale=policy.feedback_scale, iteration=iteration, published=published)
+        return serialize(head, node_times=nominal.times, node_values=nominal.values,
+                         ctrl_lower=policy.lower, ctrl_upper=policy.upper,
+                         knot_times=policy.times, qpos=policy.qpos, qvel=policy.qvel,
+                         act=policy.act, gains=policy.gains)
+    if isinstance(policy, SplinePolicy):
+        head = pb.Policy(kind=pb.Policy.SPLINE, interpolation=int(policy.kind),
+                         iteration=iteration, published=published)
+        return serialize(head, node_times=policy.times, node_values=policy.values,
+                         ctrl_lower=policy.lower, ctrl_upper=policy.upper)
+    raise NotImplementedError(
+        f"a {type(policy).__name__} has no recede.v1.Policy message (only spline and feedback "
+        "policies do)")
+
+
+def policy_message(policy: SplinePolicy | FeedbackPolicy, iteration: int = 0,
+                   published: float = 0.0) -> pb.Policy:
+    """The :class:`Policy` message of a policy (see :func:`policy_bytes`)."""
+    return pb.Policy.FromString(policy_bytes(policy, iteration, published))
+
+
+def _field(message: pb.Policy, name: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """A Tensor field of a Policy as an array of ``shape`` (default: its own), checked."""
+    t = getattr(message, name)
+    data = np.asarray(t.data, dtype=float)
+    declared = tuple(t.shape) or (data.size,)
+    expected = declared if shape is None else shape
+    if data.size != math.prod(expected) or (len(declared) > 1 and declared != expected):
+        raise ValueError(f"Policy.{name}: expected shape {expected}, got {data.size} values "
+                         f"of shape {declared}")
+    return data.reshape(expected)
+
+
+def policy_from_message(message: pb.Policy) -> PublishedPolicy:
+    """The evaluable policy of a :class:`Policy` message, with its iteration and publication time.
+
+    Raises:
+        ValueError: naming the field, for an unknown kind or interpolation or inconsistent
+            shapes.
+    """
+    lower = _field(message, "ctrl_lower", (len(message.ctrl_lower.data),))
+    nu = len(lower)
+    upper = _field(message, "ctrl_upper", (nu,))
+    try:
+        kind = Interpolation(message.interpolation)
+    except ValueError:
+        raise ValueError(f"Policy.interpolation: unknown value {message.interpolation}") from None
+    nodes = _field(message, "node_times", (len(message.node_times.data),))
+    values = _field(message, "node_values", (len(nodes), nu))
+    if message.kind == pb.Policy.SPLINE:
+        policy = SplinePolicy(nodes, values, kind, lower, upper)
+    elif message.kind == pb.Policy.FEEDBACK:
+        m = message.layout
+        layout = JointLayout(m.nq, m.nv, list(m.quaternion_qpos), list(m.quaternion_dof))
+        times = _field(message, "knot_times", (len(message.knot_times.data),))
+        T = len(times)
+        if T < 2 or not np.array_equal(nodes, times[:-1]):
+            raise ValueError(f"Policy.knot_times: expected T >= 2 knots whose first T - 1 are "
+                             f"node_times, got {T} knots and {len(nodes)} nodes")
+        qpos = _field(message, "qpos", (T, layout.nq))
+        qvel = _field(message, "qvel", (T, layout.nv))
+        act = _field(message, "act", (T, len(message.act.data) // T))
+        gains = _field(message, "gains", (T - 1, nu, 2 * layout.nv + act.shape[1]))
+        policy = FeedbackPolicy(layout, times, qpos, qvel, act, values, gains, kind, lower,
+                                upper, message.feedback_scale)
+    else:
+        raise ValueError(f"Policy.kind: unknown value {message.kind}")
+    return PublishedPolicy(policy, message.iteration, message.published)

@@ -2,7 +2,7 @@
 
 Key scheme (see ``proto/recede/v1/stream.proto``)::
 
-    recede/<server>/<agent>/{state,action,plan,traces,costs,stats,status}   published
+    recede/<server>/<agent>/{state,action,plan,policy,traces,costs,stats,status}   published
     recede/<server>/<agent>/in/state                                         accepted
     liveliness: recede/<server> and recede/<server>/<agent>
 """
@@ -19,7 +19,7 @@ from recede.v1 import stream_pb2 as spb
 ROOT = "recede"
 
 #: What the server publishes per agent, in the order ``recede watch`` shows them.
-OUTPUT_STREAMS = ("state", "action", "plan", "traces", "costs", "stats", "status")
+OUTPUT_STREAMS = ("state", "action", "plan", "policy", "traces", "costs", "stats", "status")
 
 #: Where the server accepts a state per agent.
 INPUT_STATE = "in/state"
@@ -53,6 +53,7 @@ STREAM_TYPES = {
     "state": pb.State,
     "action": spb.ActionSample,
     "plan": spb.Plan,
+    "policy": pb.Policy,
     "traces": spb.Traces,
     "costs": spb.Costs,
     "stats": pb.PlannerStats,

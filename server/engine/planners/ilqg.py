@@ -15,7 +15,9 @@ Each iteration:
 
 The published policy's action at time ``t`` interpolates the nominal actions and adds
 ``K(t) (x - x_nom(t))``, the state difference taken on the configuration manifold; without a
-state it is the nominal action. Actions are clamped to the control range.
+state it is the nominal action. Actions are clamped to the control range. The policy
+(:class:`~recede.protocol.policy.FeedbackPolicy`, with the planner's ``DofPerturbation`` as its
+joint layout) is shared with clients, which evaluate it with the same code.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from recede.protocol.policy import FeedbackPolicy, feedback
 from recede.server.engine.cost import evaluate
 from recede.server.engine.derivatives import DerivativeEngine
 from recede.server.engine.parameters import CostConfig
@@ -68,83 +71,6 @@ class ILQGSettings:
     min_linesearch_step: float = setting(
         1e-3, lower=0.0, lower_open=True, upper=1.0, doc="smallest line-search step")
     action_limits: bool = setting(True, kind=bool, doc="box-constrain actions in the backward pass")
-
-
-class FeedbackPolicy:
-    """A nominal trajectory with time-varying feedback gains. Immutable.
-
-    Args:
-        tangent: the model's manifold helper.
-        times: ``(T,)`` knot times (s).
-        qpos, qvel, act: ``(T, .)`` nominal knot states.
-        actions: ``(T-1, nu)`` nominal actions.
-        gains: ``(T-1, nu, nx)`` feedback gains.
-        kind: interpolation of the nominal actions.
-        lower, upper: ``(nu,)`` action bounds.
-    """
-
-    uses_state = True
-
-    def __init__(self, tangent: DofPerturbation, times, qpos, qvel, act, actions, gains, kind,
-                 lower, upper):
-        self._tangent = tangent
-        self.times = np.array(times, dtype=float)
-        self.qpos, self.qvel, self.act = (np.array(a, dtype=float) for a in (qpos, qvel, act))
-        self.gains = np.array(gains, dtype=float)
-        self.nominal = SplinePolicy(self.times[:-1], actions, kind, lower, upper)
-        self.lower, self.upper = lower, upper
-        for a in (self.times, self.qpos, self.qvel, self.act, self.gains):
-            a.flags.writeable = False
-
-    def actions(self, times: np.ndarray) -> np.ndarray:
-        """``(K, nu)`` nominal actions (no feedback)."""
-        return self.nominal.actions(times)
-
-    def schedule(self, times: np.ndarray) -> tuple[np.ndarray, ...]:
-        """The policy's terms at ``(K,)`` times, interpolated linearly between knots.
-
-        Returns:
-            ``u_nominal (K, nu)``, reference ``qpos (K, nq)`` (quaternions renormalised),
-            ``qvel (K, nv)``, ``act (K, na)`` and gains ``(K, nu, nx)``.
-        """
-        t = self.times
-        T = len(t)
-        i = np.minimum(np.maximum(t.searchsorted(times, side="right") - 1, 0), T - 2)
-        s = np.minimum(np.maximum((times - t[i]) / (t[i + 1] - t[i]), 0.0), 1.0)[:, None]
-        qpos = (1 - s) * self.qpos[i] + s * self.qpos[i + 1]
-        for a in self._tangent.quaternions:
-            qpos[:, a:a + 4] /= np.linalg.norm(qpos[:, a:a + 4], axis=1, keepdims=True)
-        qvel = (1 - s) * self.qvel[i] + s * self.qvel[i + 1]
-        act = (1 - s) * self.act[i] + s * self.act[i + 1]
-        # Gains live on the T-1 action knots (i <= T-2 already): interpolate there, holding the
-        # last.
-        j1 = np.minimum(i + 1, T - 2)
-        gains = (1 - s[:, :, None]) * self.gains[i] + s[:, :, None] * self.gains[j1]
-        return self.nominal.actions(times), qpos, qvel, act, gains
-
-    def feedback_actions(
-        self, time: float, qpos: np.ndarray, qvel: np.ndarray, act: np.ndarray,
-        scale: np.ndarray | float = 1.0,
-    ) -> np.ndarray:
-        """``(B, nu)`` actions for a batch of states at one time, feedback scaled per row."""
-        u, ref_qpos, ref_qvel, ref_act, gain = (a[0] for a in self.schedule(np.array([time])))
-        return feedback(self._tangent, u, ref_qpos, ref_qvel, ref_act, gain, qpos, qvel, act,
-                        scale, self.lower, self.upper)
-
-    def action(self, time: float, state: State | None = None) -> np.ndarray:
-        """``(nu,)`` the action at ``time``; with a state, the feedback term is added."""
-        if state is None:
-            return self.nominal.action(time)
-        return self.feedback_actions(time, state.qpos[None], state.qvel[None], state.act[None])[0]
-
-
-def feedback(tangent, u, ref_qpos, ref_qvel, ref_act, gain, qpos, qvel, act, scale, lower,
-             upper) -> np.ndarray:
-    """``clip(u + scale K (x - x_ref))`` for a batch of states ``(B, .)``: ``(B, nu)``."""
-    dx = np.concatenate([tangent.difference(ref_qpos, qpos), qvel - ref_qvel, act - ref_act],
-                        axis=-1)
-    out = u + np.asarray(scale)[..., None] * (dx @ gain.T)
-    return np.minimum(np.maximum(out, lower), upper)
 
 
 def regularization_factor(improvement: float, expected: np.ndarray, step: float) -> float:
