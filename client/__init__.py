@@ -14,7 +14,14 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING
 
-from recede.client.agent import Agent, AgentError, BestTrajectory, PlannerStats, start_server
+from recede.client.agent import (
+    Agent,
+    AgentError,
+    BestTrajectory,
+    PlannerStats,
+    Policy,
+    start_server,
+)
 from recede.client.stream import Streams, Subscription
 
 if TYPE_CHECKING:
@@ -24,8 +31,8 @@ if TYPE_CHECKING:
 # Names loaded on first use (they import MuJoCo): name -> module.
 _LAZY = {"RemotePlant": "recede.client.loop", "ZenohPlant": "recede.client.bridge"}
 
-__all__ = ["Agent", "AgentError", "BestTrajectory", "PlannerStats", "RemotePlant", "Streams",
-           "Subscription", "ZenohPlant", "start_server"]
+__all__ = ["Agent", "AgentError", "BestTrajectory", "PlannerStats", "Policy", "RemotePlant",
+           "Streams", "Subscription", "ZenohPlant", "start_server"]
 
 
 def __getattr__(name: str) -> object:

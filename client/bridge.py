@@ -44,10 +44,15 @@ class ZenohPlant(RemotePlant):
         client: the remote agent (creates and configures it over gRPC).
         task: the task, built locally.
         streams: a Zenoh session on the agent's server (``client.open_streams()``).
-        realtime: pace the loop to wall-clock time; the action is then the latest one received
-            rather than waited for, as a robot's control loop would use it, and the task state
+        realtime: pace the loop to wall-clock time, as a robot's control loop runs: the plant
+            sends its state once per control step, never waits, and evaluates the newest policy
+            received on the ``policy`` stream at every physics step (with ``policy=False``: the
+            latest action received, sending its state every physics step); the task state is
             the latest answer received.
         timeout: seconds a step waits for the action (and state) answering its state.
+        policy: in real time, evaluate the streamed policy locally (see ``realtime``). Without
+            ``realtime`` the plant runs in lockstep (each physics step's state answered by its
+            action) either way.
 
     Attributes:
         round_trips: seconds from publishing a state to its action's arrival, per waited step.
@@ -57,24 +62,46 @@ class ZenohPlant(RemotePlant):
     transport = "zenoh"
 
     def __init__(self, client: RemoteAgent, task: Task, streams: Streams,
-                 realtime: bool = False, timeout: float = ACTION_TIMEOUT):
+                 realtime: bool = False, timeout: float = ACTION_TIMEOUT, policy: bool = True):
         self.streams = streams
         self.timeout = timeout
         self._agent_id = client.stream_key.split("/")[2]
-        self._actions = streams.subscribe(self._agent_id, "action", latest=True)
+        streamed = policy and realtime
+        self._actions = None if streamed else streams.subscribe(self._agent_id, "action",
+                                                                latest=True)
+        self._policies = streams.subscribe(self._agent_id, "policy") if streamed else None
         self._states = streams.subscribe(self._agent_id, "state", latest=True)
         self._action = np.zeros(task.model.nu)
         self.round_trips: list[float] = []
         self.awaited = 0
         streams.wait_for_input(self._agent_id, timeout)
-        super().__init__(client, task, background=True, realtime=realtime)
+        super().__init__(client, task, background=True, realtime=realtime, policy=streamed)
+        if streamed:  # the stream publishes after an iteration: start from the current one
+            self._fetch_policy()
 
     def planner_step(self, iterations: int = 1) -> None:
-        """The server plans in the background: nothing to ask for."""
+        """The server plans in the background; evaluating its policy, the plant sends its state.
+
+        That is once per control step (the control rate), with the newest answer adopted first;
+        in the other modes states go out with every physics step.
+        """
+        if self.uses_policy:
+            self._adopt_arrived()
+            self._publish()
 
     def get_action(self) -> np.ndarray:
-        """The last action received."""
+        """The newest policy's action at the plant's time and state (or the last action)."""
+        if self.uses_policy:
+            self._take_newer_policy()
+            return self._policy.action(self.data.time, self.data)
         return self._action
+
+    def _take_newer_policy(self) -> None:
+        """Takes the newest policy that has arrived on the stream (never waits)."""
+        try:
+            self._policy = self._policies.get(timeout=0.0)
+        except TimeoutError:
+            pass
 
     def _publish(self) -> float:
         """Publishes the plant's physics; returns when (``perf_counter``)."""
@@ -132,8 +159,8 @@ class ZenohPlant(RemotePlant):
             ) from None
 
     def step(self):
-        """One physics step with the action the server sent for the current state."""
-        self._action = np.asarray(self._exchange())
+        """One physics step with the server's action for the current state."""
+        self._action = self.get_action() if self.uses_policy else np.asarray(self._exchange())
         self.data.ctrl[:] = self._action
         mujoco.mj_step(self.model, self.data)
         self._pace()
@@ -145,6 +172,7 @@ class ZenohPlant(RemotePlant):
 
     def close(self) -> None:
         """Stops background planning and the subscriptions."""
-        self._actions.close()
-        self._states.close()
+        for subscription in (self._actions, self._policies, self._states):
+            if subscription is not None:
+                subscription.close()
         super().close()

@@ -2,8 +2,11 @@
 
 :class:`RemotePlant` runs the task's model locally (the plant) and asks a remote agent for the
 plan: at each control step it sends its state (``SetState``; the server runs the task's
-transition on it), plans (``PlannerStep``, or reads the background plan when the server plans
-continuously) and then applies ``GetAction`` at every physics step. It offers what
+transition on it), plans (``PlannerStep``, or lets the server plan continuously) and fetches the
+policy (``GetPolicy``), which it evaluates itself at every physics step with the server's own
+code (:mod:`recede.protocol.policy`): no network round trip sits inside the physics loop. With
+``policy=False`` it asks ``GetAction`` at every physics step instead, as MJPC's clients do. It
+offers what
 :func:`recede.server.tools.demo.run_closed_loop` drives, so a remote run reports exactly like a
 local ``recede demo``.
 
@@ -124,8 +127,11 @@ class RemotePlant:
     Args:
         client: the remote agent (its task must match ``task``).
         task: the task, built locally (model, residual, success criterion).
-        background: the server plans continuously; ``planner_step`` then only sends the state.
+        background: the server plans continuously; ``planner_step`` then only sends the state
+            (and fetches the policy).
         realtime: pace the loop to wall-clock time (sleep when ahead).
+        policy: evaluate the server's policy locally (fetched once per control step); False:
+            one ``GetAction`` per physics step.
 
     Attributes:
         calls: gRPC calls the plant made (each a round trip), for the run's summary.
@@ -136,9 +142,11 @@ class RemotePlant:
     transport = "grpc"
 
     def __init__(self, client: RemoteAgent, task: Task, background: bool = False,
-                 realtime: bool = False):
+                 realtime: bool = False, policy: bool = True):
         self.client, self.task, self.model = client, task, task.model
         self.background, self.realtime = background, realtime
+        self.uses_policy = policy
+        self._policy = None  # the server's policy, fetched after each control step's state
         self.calls = self.states_sent = 0
         self.answers = Answers()
         self.data = mujoco.MjData(self.model)
@@ -208,17 +216,42 @@ class RemotePlant:
         return self.state
 
     def planner_step(self, iterations: int = 1) -> None:
-        """Sends the state and plans (or, planning in the background, just sends the state)."""
+        """Sends the state and plans (or, planning in the background, just sends the state).
+
+        Then, evaluating the policy locally, fetches it (the plan for the state just sent, or
+        the background planner's latest).
+        """
         self._push_state()
         if not self.background:
             self.client.planner_step(iterations)
             self.calls += 1
+        if self.uses_policy:
+            self._fetch_policy()
+
+    def _fetch_policy(self) -> None:
+        self._policy = self.client.get_policy()
+        self.calls += 1
 
     def get_action(self) -> np.ndarray:
-        """The remote policy's action at the plant's time."""
+        """The remote policy's action at the plant's time (and state, for feedback policies)."""
+        if self.uses_policy:
+            if self._policy is None:
+                self._fetch_policy()
+            return self._policy.action(self.data.time, self.data)
         action = self.client.get_action(time=self.data.time)
         self.calls += 1
         return action
+
+    def plan_age(self) -> tuple[float | None, int | None]:
+        """How old the policy is whose action the plant applies.
+
+        Returns:
+            Seconds since the server published it (wall clock), and None (the server's newer
+            iterations are not known here); ``(None, None)`` asking ``GetAction`` per step.
+        """
+        if not self.uses_policy or self._policy is None or not self._policy.published:
+            return None, None
+        return self._policy.age(), None
 
     def step(self) -> State:
         """One plant step with the remote action (paced to real time if asked)."""

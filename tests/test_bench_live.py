@@ -61,16 +61,17 @@ def test_a_live_run_over_both_transports_records_sane_values(first_run):
         assert age["samples"] + age["unmatched"] == steps, age
         assert age["samples"] > steps // 2, age
         assert 0 <= age["p50_ms"] <= age["p99_ms"] < 1e3 * r["wall_time"], age
+        # The plants evaluate the server's policy and say how old it is (its publish time).
+        assert age["method"] == "reported by the plant" and age["p99_iterations"] is None, age
         if transport == "grpc":
-            # Requests it waits on: GetAction per physics step, the state once per control step.
-            assert r["rpcs"] >= 2 * steps and r["round_trips"] == r["rpcs"], r
-            assert r["round_trips_per_physics_step"] >= 2, r
+            # Requests it waits on, once per control step (one physics step here): SetState and
+            # GetPolicy; no action crosses the network.
+            assert r["rpcs"] == 2 * steps and r["round_trips"] == r["rpcs"], r
+            assert r["round_trips_per_physics_step"] == pytest.approx(2.0), r
             assert r["states_sent"] == steps, r
-            assert age["p99_iterations"] is None
         else:
-            # Only the state, published once per physics step; in real time nothing waits.
+            # Only the state, published once per control step; in real time nothing waits.
             assert r["rpcs"] == 0 and r["round_trips"] == 0 and r["states_sent"] == steps, r
-            assert age["p50_iterations"] >= 0 and age["p99_iterations"] >= age["p50_iterations"]
         assert r["states_sent_per_physics_step"] == pytest.approx(1.0)
 
 

@@ -119,14 +119,12 @@ def test_demo_realtime_option(server, tmp_path):
     # A behaviour check, not a speed target: paced, the loop never runs ahead of the wall clock.
     assert data["realtime_factor"] <= 1.0 + REALTIME_SLACK, data
     # The summary says what the server ran and what the plant asked, per control step: one
-    # SetState, one PlannerStep, one GetAction per physics step and one for the log.
+    # SetState, one PlannerStep and one GetPolicy (every action is evaluated at the plant).
     remote = data["remote"]
     assert remote["realtime"] and not remote["background"] and remote["transport"] == "grpc"
     assert data["iterations"] == remote["server_iterations"] == round(
         TOO_SHORT_S / data["control_timestep"])
-    steps = data["physics_steps_per_control"]
-    assert remote["round_trips_per_control_step"] == pytest.approx(
-        3 + steps + 1 / remote["server_iterations"])
+    assert remote["round_trips_per_control_step"] == pytest.approx(3)
 
 
 def _peer_config(path: Path, connect: str) -> Path:

@@ -170,8 +170,9 @@ def test_remote_closed_loop_demo(address, tmp_path, capsys, background):
     assert "on 127.0.0.1" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("policy", [True, False])
 @pytest.mark.parametrize("background", [False, True])
-def test_remote_summary_reports_what_the_server_ran(address, background):
+def test_remote_summary_reports_what_the_server_ran(address, background, policy):
     # A remote run's summary counts the server's iterations (its PlannerStats before and after)
     # and the plant's gRPC calls, not the iterations asked for.
     from recede.client.loop import RemotePlant
@@ -180,7 +181,7 @@ def test_remote_summary_reports_what_the_server_ran(address, background):
 
     with Agent("cartpole", server_address=address, seed=1) as client:
         client.planner_step(3)  # iterations before the run are not the run's
-        plant = RemotePlant(client, load_task("cartpole"), background=background)
+        plant = RemotePlant(client, load_task("cartpole"), background=background, policy=policy)
         try:
             before = client.planner_stats().iterations
             result = run_closed_loop(plant, 0.05, iterations_per_step=2)
@@ -194,13 +195,18 @@ def test_remote_summary_reports_what_the_server_ran(address, background):
     if background:
         assert result.iterations_per_step is None
         assert 0 < remote.server_iterations <= after - before
-        per_control = 1 + substeps  # SetState; GetAction per physics step
+        per_control = 1  # SetState
     else:
         assert result.iterations_per_step == 2
         assert remote.server_iterations == after - before == 2 * nsteps
-        per_control = 2 + substeps  # SetState, PlannerStep; GetAction per physics step
-    # The loop's record() reads the action too: once per control step and once at the end.
-    assert remote.round_trips == nsteps * (per_control + 1) + 1
+        per_control = 2  # SetState, PlannerStep
+    if policy:
+        # GetPolicy once per control step; every action (the physics steps', and the one the
+        # loop's record() reads per control step and at the end) is evaluated at the plant.
+        assert remote.round_trips == nsteps * (per_control + 1)
+    else:
+        # GetAction per physics step, and for record() once per control step and at the end.
+        assert remote.round_trips == nsteps * (per_control + substeps + 1) + 1
     assert remote.states_sent == nsteps
     assert remote.round_trips_per_control_step == pytest.approx(remote.round_trips / nsteps)
     assert remote.round_trips_per_physics_step == pytest.approx(
@@ -294,3 +300,48 @@ def test_update_changes_state_mode_weights_and_parameters_together(address):
         # A second change, back to the first mode: get_mode follows every update.
         agent.update(mode="Loop")
         assert agent.get_mode() == "Loop"
+
+
+@pytest.mark.parametrize("planner", ["sampling", "ilqg"])
+def test_a_plant_evaluating_the_policy_acts_as_one_asking_every_step(address, planner):
+    # Synchronous planning, one physics step per control step: the policy the plant fetches
+    # after each PlannerStep is the one GetAction evaluates, at the state just sent, so both
+    # plants follow the same trajectory.
+    from recede.client.loop import RemotePlant
+    from recede.server.engine.registry import load_task
+    from recede.server.tools.demo import run_closed_loop
+
+    logs = {}
+    for policy in (True, False):
+        with Agent("particle", server_address=address, planner=planner, seed=3) as client:
+            plant = RemotePlant(client, load_task("particle"), policy=policy)
+            try:
+                logs[policy] = run_closed_loop(plant, 0.1).log
+            finally:
+                plant.close()
+    assert logs[True].qpos.shape[0] > 5
+    for name in ("qpos", "qvel", "ctrl"):
+        np.testing.assert_allclose(getattr(logs[True], name), getattr(logs[False], name),
+                                   rtol=0, atol=1e-12, err_msg=name)
+    assert np.ptp(logs[True].ctrl, axis=0).max() > 0  # the plan did change the action
+
+
+def test_a_plant_feeds_its_own_state_back_between_control_steps(address):
+    # Between control steps (the server knows only the state sent at the last one) the plant's
+    # feedback policy acts on the plant's own state, which GetAction cannot see.
+    from recede.client.loop import RemotePlant
+    from recede.server.engine.registry import load_task
+
+    with Agent("particle", server_address=address, planner="ilqg", seed=3) as client:
+        plant = RemotePlant(client, load_task("particle"))
+        try:
+            plant.planner_step()
+            policy = plant._policy
+            assert policy.uses_state and policy.iteration == 1
+            plant.data.qvel[:] += 0.05  # off the nominal, not sent
+            action = plant.get_action()
+            np.testing.assert_array_equal(action, policy.action(plant.data.time, plant.data))
+            assert np.abs(action - policy.action(plant.data.time, None)).max() > 1e-6
+            assert plant.plan_age()[0] >= 0.0
+        finally:
+            plant.close()

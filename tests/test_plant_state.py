@@ -455,6 +455,6 @@ def test_particle_reaches_goals_in_real_time(server, mode):
     assert result.iterations == remote.server_iterations
     if remote.transport == "zenoh":  # one state per physics step, never a wait
         assert (remote.round_trips, remote.states_per_physics_step) == (0, 1)
-    else:  # SetState per control step, GetAction per physics step and one for the log
+    else:  # SetState and GetPolicy per control step; actions are evaluated at the plant
         steps = round(result.sim_time / result.control_timestep)
-        assert remote.round_trips == steps * (2 + result.physics_steps_per_control) + 1
+        assert remote.round_trips == steps * 2

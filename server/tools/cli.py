@@ -102,7 +102,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return _demo_remote(args)
     remote_only = [flag for flag, given in (
         ("--zenoh", args.zenoh is not None), ("--zenoh-config", bool(args.zenoh_config)),
-        ("--background", args.background), ("--realtime", args.realtime)) if given]
+        ("--background", args.background), ("--realtime", args.realtime),
+        ("--action-per-step", args.action_per_step)) if given]
     if remote_only:
         # A local demo is synchronous (see the README): these would be silently ignored.
         verb = "needs" if len(remote_only) == 1 else "need"
@@ -150,7 +151,7 @@ def _demo_remote(args: argparse.Namespace) -> int:
             plant = stack.enter_context(remote_plant(
                 client, task, zenoh=zenoh, connect=args.zenoh or None,
                 config_file=args.zenoh_config, background=args.background,
-                realtime=args.realtime))
+                realtime=args.realtime, policy=not args.action_per_step))
         except TransportError as e:
             print(f"recede: {_zenoh_words(e)}", file=sys.stderr)
             return EXIT_USAGE
@@ -317,6 +318,10 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
                    help="with --server: let the server plan continuously instead of per step")
     p.add_argument("--realtime", action="store_true",
                    help="with --server: pace the plant to wall-clock time")
+    p.add_argument("--action-per-step", action="store_true",
+                   help="with --server: ask the server for every physics step's action "
+                   "(GetAction, or over Zenoh the action stream), as MJPC's clients do, instead "
+                   "of evaluating its policy at the plant")
     p.add_argument("--zenoh", nargs="?", const="", default=None, metavar="ENDPOINT",
                    help="with --server: exchange states and actions over Zenoh instead of gRPC "
                    "(the server plans in the background); ENDPOINT defaults to the server's own")

@@ -75,7 +75,8 @@ class TransportError(RuntimeError):
 @contextlib.contextmanager
 def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
                  connect: str | None = None, config_file: str | None = None,
-                 background: bool = False, realtime: bool = False) -> Iterator:
+                 background: bool = False, realtime: bool = False,
+                 policy: bool = True) -> Iterator:
     """A local plant of ``task`` under ``client``'s agent, closed (with its session) on exit.
 
     Args:
@@ -87,6 +88,8 @@ def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
         config_file: a Zenoh JSON5 config instead of ``connect`` (implies ``zenoh``).
         background: over gRPC, the server plans continuously.
         realtime: pace the plant to the wall clock.
+        policy: evaluate the server's policy at the plant (False: ask for every physics step's
+            action, as MJPC's clients do).
 
     Raises:
         TransportError: no Zenoh session, or nobody answers at that endpoint.
@@ -106,7 +109,7 @@ def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
         except (RuntimeError, ValueError, zenoh_lib.ZError) as e:
             raise TransportError(f"{where}: {e}") from e
         try:
-            plant = ZenohPlant(client, task, streams, realtime=realtime)
+            plant = ZenohPlant(client, task, streams, realtime=realtime, policy=policy)
         except TimeoutError as e:  # nobody answers there: a wrong endpoint, most likely
             streams.close()
             raise TransportError(f"{where}: {e}") from e
@@ -114,7 +117,8 @@ def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
             streams.close()
             raise
     else:
-        plant = RemotePlant(client, task, background=background, realtime=realtime)
+        plant = RemotePlant(client, task, background=background, realtime=realtime,
+                            policy=policy)
     try:
         yield plant
     finally:
