@@ -93,7 +93,7 @@ class ZenohPlant(RemotePlant):
         """The newest policy's action at the plant's time and state (or the last action)."""
         if self.uses_policy:
             self._take_newer_policy()
-            return self._policy.action(self.data.time, self.data)
+            return self._evaluate()
         return self._action
 
     def _take_newer_policy(self) -> None:

@@ -237,21 +237,26 @@ class RemotePlant:
         if self.uses_policy:
             if self._policy is None:
                 self._fetch_policy()
-            return self._policy.action(self.data.time, self.data)
+            return self._evaluate()
         action = self.client.get_action(time=self.data.time)
         self.calls += 1
         return action
 
+    def _evaluate(self) -> np.ndarray:
+        """The policy's action at the plant's time and state, noting the policy's age then."""
+        policy = self._policy
+        self._applied_age = policy.age() if policy.published else None
+        return policy.action(self.data.time, self.data)
+
     def plan_age(self) -> tuple[float | None, int | None]:
-        """How old the policy is whose action the plant applies.
+        """How old the policy was when the plant last evaluated it for an action.
 
         Returns:
             Seconds since the server published it (wall clock), and None (the server's newer
-            iterations are not known here); ``(None, None)`` asking ``GetAction`` per step.
+            iterations are not known here); ``(None, None)`` asking ``GetAction`` per step, or
+            before the first plan.
         """
-        if not self.uses_policy or self._policy is None or not self._policy.published:
-            return None, None
-        return self._policy.age(), None
+        return getattr(self, "_applied_age", None), None
 
     def step(self) -> State:
         """One plant step with the remote action (paced to real time if asked)."""
