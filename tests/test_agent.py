@@ -604,6 +604,30 @@ def test_stop_planning_lifts_the_cpu_reserve(agent):
     assert engine._ncpu == before
 
 
+@pytest.mark.parametrize("reserve", [0, 1])
+def test_background_planning_leaves_the_cpus_it_is_told_to(reserve, monkeypatch):
+    # By default the planner takes every CPU (plants call once per control step); a server for
+    # per-step clients keeps one for requests.
+    from recede.server.engine.rollout import RolloutEngine
+
+    seen = []
+    original = RolloutEngine.reserve_cpus
+    monkeypatch.setattr(RolloutEngine, "reserve_cpus",
+                        lambda self, count: (seen.append(count), original(self, count))[1])
+    kwargs = {} if reserve == 0 else {"reserve_cpus": reserve}
+    agent = Agent(make_task(point_xml()), nthread=0, **kwargs)
+    try:
+        assert agent.reserve_cpus == reserve
+        agent.start_planning()
+        agent.stop_planning()
+    finally:
+        agent.close()
+    assert seen == [reserve, 0]
+    for bad in (-1, 1.5, None):
+        with pytest.raises(InvalidArgumentError, match="reserve_cpus: expected an integer >= 0"):
+            Agent(make_task(point_xml()), nthread=0, reserve_cpus=bad)
+
+
 def test_planner_settings_use_full_numeric_names(agent):
     settings = agent.planner_settings()
     assert settings["agent_horizon"] == (0.5,) and settings["agent_timestep"] == (0.01,)

@@ -209,6 +209,36 @@ def test_serve_max_agents_option():
     assert bad.returncode == 2 and "--max-agents must be >= 1" in bad.stderr
 
 
+@pytest.mark.parametrize("given, expected", [((), 0), (("--reserve-cpus", "1"), 1)])
+def test_serve_reserve_cpus_option(given, expected, monkeypatch):
+    # The option reaches every agent the server creates (the CLI builds the server in process
+    # here, so the agent behind the id can be read).
+    from recede.server.tools import serve as serve_module
+
+    built = {}
+    original = serve_module.create_server
+
+    def create_server(*args, **kwargs):
+        built["server"] = original(*args, **kwargs)
+        return built["server"]
+
+    def serve(host, port, workers, max_agents, zenoh_config=None, server_id=None,
+              reserve_cpus=0):
+        server = create_server(host, port, workers, max_agents, zenoh_config=zenoh_config,
+                               server_id=server_id, reserve_cpus=reserve_cpus)
+        try:
+            with Agent("particle", server_address=f"127.0.0.1:{server.port}") as agent:
+                built["reserve"] = server.service._agents[agent.agent_id].reserve_cpus
+        finally:
+            server.stop()
+        return 0
+
+    monkeypatch.setattr(serve_module, "serve", serve)
+    assert main(["serve", "--port", "0", "--no-zenoh", *given]) == 0
+    assert built["reserve"] == expected
+    assert main(["serve", "--port", "0", "--no-zenoh", "--reserve-cpus", "-1"]) == 2
+
+
 def _hold_a_worker(channel: grpc.Channel) -> tuple[threading.Event, threading.Thread]:
     """Opens a reflection stream and keeps it open, occupying one RPC worker thread.
 

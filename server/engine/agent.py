@@ -65,6 +65,8 @@ class Agent:
             (``{"sampling_trajectories": 32, "agent_horizon": 1.0, "task_risk": 0.5}``).
         seed: seeds the planner's and the transition's random generators.
         nthread: rollout threads (None chooses by timing; see :class:`RolloutEngine`).
+        reserve_cpus: CPUs background planning leaves free for requests (see
+            :meth:`start_planning`).
 
     Raises:
         NotFoundError: unknown task or planner.
@@ -79,6 +81,7 @@ class Agent:
         settings: Mapping[str, float | Sequence[float]] | None = None,
         seed: int = 0,
         nthread: int | None = None,
+        reserve_cpus: int = BACKGROUND_RESERVED_CPUS,
     ):
         self.task = load_task(task) if isinstance(task, str) else task
         self.model = self.task.model
@@ -88,6 +91,10 @@ class Agent:
         planner_seed, task_seed = self._seed.spawn(2)
         self._task_rng = np.random.default_rng(task_seed)
         self._nthread = nthread
+        if not (isinstance(reserve_cpus, int) and reserve_cpus >= 0):
+            raise InvalidArgumentError(
+                f"reserve_cpus: expected an integer >= 0, got {reserve_cpus}")
+        self.reserve_cpus = reserve_cpus
         self._lock = threading.RLock()  # plant data, state and config
         self._plan_lock = threading.Lock()  # planner iterations
         self._stats: IterationStats | None = None
@@ -176,16 +183,17 @@ class Agent:
     def start_planning(self) -> None:
         """Plans continuously in a background thread from the latest state (idempotent).
 
-        While it plans, its rollouts leave one CPU free (on machines with more than one), so
-        requests to read actions and write states are answered promptly. On the project's
-        2-core machine (cartpole, BENCHMARKS.md) this moved a SetState + GetAction round trip
-        over gRPC from p50 3.0-4.4 / p99 11-14 ms to p50 1.7-2.1 / p99 8.6-9.5 ms, for 25-35 %
-        fewer iterations per second.
+        While it plans, its rollouts leave :attr:`reserve_cpus` CPUs free (on machines with
+        more), so requests are answered promptly. Keeping one on the project's 2-core machine
+        (cartpole, BENCHMARKS.md) moved a SetState + GetAction round trip over gRPC from p50
+        3.0-4.4 / p99 11-14 ms to p50 1.7-2.1 / p99 8.6-9.5 ms, for 25-35 % fewer iterations per
+        second; since plants evaluate the streamed policy and call once per control step, the
+        default keeps none (20-45 % more iterations per second live).
         """
         if self._background is not None and not self._background.alive:
             self.stop_planning()  # an iteration failed: start over
         if self._background is None:
-            self.planner.problem.engine.reserve_cpus(BACKGROUND_RESERVED_CPUS)
+            self.planner.problem.engine.reserve_cpus(self.reserve_cpus)
             self._background = BackgroundPlanner(self.planner_step)
 
     def stop_planning(self) -> None:

@@ -10,8 +10,13 @@ from collections.abc import Callable
 
 log = logging.getLogger("recede.server")
 
-# CPUs background planning leaves to request handling (see Agent.start_planning).
-BACKGROUND_RESERVED_CPUS = 1
+# CPUs background planning leaves to request handling by default (see Agent.start_planning).
+# None: plants evaluate the streamed policy and call once per control step, so the planner's
+# rollouts take every CPU (measured on 2 cores: 20-45 % more iterations/s on hand,
+# humanoid_stand and quadruped_flat in `recede bench live`, and younger plans). Clients that ask
+# for an action every physics step (MJPC's) answer faster with one CPU kept: `recede serve
+# --reserve-cpus 1`.
+BACKGROUND_RESERVED_CPUS = 0
 
 
 class BackgroundPlanner:

@@ -22,6 +22,7 @@ import numpy as np
 
 from recede.protocol import messages
 from recede.server.engine.agent import Agent
+from recede.server.engine.background import BACKGROUND_RESERVED_CPUS
 from recede.server.engine.checks import check_residual
 from recede.server.engine.errors import (
     FailedPreconditionError,
@@ -177,10 +178,12 @@ class AgentService(agent_pb2_grpc.AgentServicer):
     """
 
     def __init__(self, max_agents: int = 16, nthread: int | None = None,
+                 reserve_cpus: int = BACKGROUND_RESERVED_CPUS,
                  on_change: Callable[[str, Agent | None], str] | None = None,
                  server_info: pb.GetServerInfoResponse | None = None):
         self.max_agents = max_agents
         self._nthread = nthread
+        self._reserve_cpus = reserve_cpus
         self._agents: dict[str, Agent] = {}
         self._stream_keys: dict[str, str] = {}
         self._clocks: dict[str, PolicyClock] = {}
@@ -234,7 +237,7 @@ class AgentService(agent_pb2_grpc.AgentServicer):
                     "close one first")
         agent = Agent(task, planner=request.planner or None,
                       settings=convert.settings_dict(request.settings), seed=request.seed,
-                      nthread=self._nthread)
+                      nthread=self._nthread, reserve_cpus=self._reserve_cpus)
         clock = PolicyClock()
         agent.add_listener(clock)  # before the streams': it notes a policy before they see it
         with self._lock:

@@ -206,6 +206,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if args.workers < 1 or args.max_agents < 1:
         print("recede: --workers and --max-agents must be >= 1", file=sys.stderr)
         return EXIT_USAGE
+    if args.reserve_cpus < 0:
+        print(f"recede: --reserve-cpus must be >= 0, got {args.reserve_cpus}", file=sys.stderr)
+        return EXIT_USAGE
     if args.no_zenoh and args.zenoh_config:
         print("recede: --no-zenoh and --zenoh-config exclude each other", file=sys.stderr)
         return EXIT_USAGE
@@ -220,7 +223,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         config = loopback_config(listen=[f"tcp/127.0.0.1:{port}"])
     try:
         return serve(args.host, args.port, args.workers, args.max_agents, zenoh_config=config,
-                     server_id=args.server_id)
+                     server_id=args.server_id, reserve_cpus=args.reserve_cpus)
     except AddressInUseError as e:
         if e.transport == "gRPC":
             hint = "choose another --port, or --port 0 for a free one"
@@ -344,6 +347,10 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=50051, help="port (default 50051; 0 picks one)")
     p.add_argument("--workers", type=int, default=8, help="RPC worker threads (default 8)")
     p.add_argument("--max-agents", type=int, default=16, help="agents at once (default 16)")
+    p.add_argument("--reserve-cpus", type=int, default=0, metavar="N",
+                   help="CPUs an agent planning in the background leaves to requests (default "
+                   "0: plants that evaluate the streamed policy call once per control step; 1 "
+                   "answers clients that ask for every physics step's action faster)")
     _task_paths(p)
     z = p.add_argument_group(
         "streaming", "Every agent's state, action, plan, traces, costs and stats are published "

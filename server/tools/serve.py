@@ -23,6 +23,7 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from recede.server.engine.background import BACKGROUND_RESERVED_CPUS
 from recede.server.rpc.service import AgentService, _version
 from recede.v1 import agent_pb2, agent_pb2_grpc
 
@@ -110,7 +111,8 @@ class Server:
 
 def create_server(host: str = "127.0.0.1", port: int = 0, workers: int = 8,
                   max_agents: int = 16, nthread: int | None = None, zenoh_config=None,
-                  server_id: str | None = None) -> Server:
+                  server_id: str | None = None,
+                  reserve_cpus: int = BACKGROUND_RESERVED_CPUS) -> Server:
     """Builds and starts a server bound to ``host:port`` (port 0 picks a free one).
 
     Args:
@@ -119,6 +121,7 @@ def create_server(host: str = "127.0.0.1", port: int = 0, workers: int = 8,
         workers: RPC worker threads.
         max_agents: agents the server may hold at once.
         nthread: rollout threads per agent (None chooses by timing).
+        reserve_cpus: CPUs an agent planning in the background leaves to requests.
         zenoh_config: a ``zenoh.Config`` to stream agents with
             (:mod:`recede.protocol.zenoh_config`); None: no streaming.
         server_id: the ``<server>`` chunk of stream keys (default: the host name).
@@ -143,14 +146,14 @@ def create_server(host: str = "127.0.0.1", port: int = 0, workers: int = 8,
                 raise AddressInUseError("Zenoh", endpoint.group(1) if endpoint else "") from None
             raise RuntimeError(re.sub(r" at \S+\.rs:\d+\.?", "", str(e))) from None
     try:
-        return _start(host, port, workers, max_agents, nthread, streams)
+        return _start(host, port, workers, max_agents, nthread, streams, reserve_cpus)
     except BaseException:
         if streams is not None:
             streams.close()
         raise
 
 
-def _start(host, port, workers, max_agents, nthread, streams) -> Server:
+def _start(host, port, workers, max_agents, nthread, streams, reserve_cpus) -> Server:
     health_servicer = health.HealthServicer(
         experimental_non_blocking=True,
         experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=1))
@@ -174,8 +177,8 @@ def _start(host, port, workers, max_agents, nthread, streams) -> Server:
             version=info.version, server_id=streams.server_id, streaming=True,
             zenoh_listen=settings.listen, zenoh_connect=settings.connect,
             zenoh_mode=settings.mode)
-    service = AgentService(max_agents=max_agents, nthread=nthread, on_change=on_change,
-                           server_info=info)
+    service = AgentService(max_agents=max_agents, nthread=nthread, reserve_cpus=reserve_cpus,
+                           on_change=on_change, server_info=info)
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="recede-rpc"),
         options=[("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
@@ -202,7 +205,7 @@ def _start(host, port, workers, max_agents, nthread, streams) -> Server:
 
 
 def serve(host: str, port: int, workers: int, max_agents: int, zenoh_config=None,
-          server_id: str | None = None) -> int:
+          server_id: str | None = None, reserve_cpus: int = BACKGROUND_RESERVED_CPUS) -> int:
     """Runs a server until SIGTERM or SIGINT.
 
     Prints ``recede zenoh: ...`` (when streaming) and then ``recede listening on HOST:PORT``
@@ -214,7 +217,7 @@ def serve(host: str, port: int, workers: int, max_agents: int, zenoh_config=None
 
         zenoh.init_log_from_env_or("error")  # RUST_LOG overrides
     server = create_server(host, port, workers, max_agents, zenoh_config=zenoh_config,
-                           server_id=server_id)
+                           server_id=server_id, reserve_cpus=reserve_cpus)
     if server.streams is not None:
         settings = server.streams.info.settings
         where = []
