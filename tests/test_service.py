@@ -368,6 +368,14 @@ def test_node_client_example(server):
     result = json.loads(out.stdout)
     assert result["iterations"] == 5 and len(result["action"]) == 1
     assert -1.0 <= result["action"][0] <= 1.0
+    # The example evaluates GetPolicy's spline itself, and asks SetState for the action: both
+    # are GetAction's action (the same state and plan).
+    assert result["policy_iteration"] == 5
+    assert result["policy_action"] == pytest.approx(result["action"], abs=1e-12, rel=0)
+    assert result["policy_action_later"] == pytest.approx(result["action_later"], abs=1e-12,
+                                                          rel=0)
+    assert result["action_later"] != result["action"]  # the plan's interpolation is exercised
+    assert result["set_state_action"] == pytest.approx(result["action"], abs=1e-12, rel=0)
 
 
 def test_update_applies_everything_or_nothing(stub):

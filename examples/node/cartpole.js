@@ -2,7 +2,10 @@
 //
 //   node cartpole.js [HOST:PORT]      (default 127.0.0.1:50051; start it with `recede serve`)
 //
-// Creates a cartpole agent, sets a state, runs planner iterations and prints the action as JSON.
+// Creates a cartpole agent, sets a state, runs planner iterations and prints the action as JSON:
+// once as GetAction returns it, once evaluated here from GetPolicy (the plan itself, so a plant
+// needs no round trip per physics step), and once from SetState with return_action (state to
+// action in one call).
 "use strict";
 
 const path = require("path");
@@ -15,6 +18,7 @@ const definition = protoLoader.loadSync("recede/v1/agent.proto", {
   includeDirs: [protoRoot],
   keepCase: true,
   longs: Number,
+  enums: String,
   defaults: true,
   oneofs: true,
 });
@@ -30,6 +34,43 @@ function call(method, request) {
   });
 }
 
+// A Tensor message as rows: shape [] or [n] gives a flat array, [S, nu] an array of S rows.
+function rows(tensor) {
+  const { data, shape } = tensor;
+  if (shape.length < 2) return data;
+  const width = shape[1];
+  return Array.from({ length: shape[0] }, (_, i) => data.slice(i * width, (i + 1) * width));
+}
+
+// A SPLINE policy's action at `time`, as recede.protocol.policy.SplinePolicy (and MJPC's
+// TimeSpline): constant before the first node and after the last; cubic slopes are finite
+// differences, one-sided at the ends and the mean of the two neighbouring slopes inside; the
+// result is clamped to the control range. (FEEDBACK policies, iLQG's, add gains times the state
+// difference: see proto/recede/v1/agent.proto.)
+function splineAction(policy, time) {
+  if (policy.kind !== "SPLINE") throw new Error(`policy kind ${policy.kind}: not a spline`);
+  const t = policy.node_times.data, p = rows(policy.node_values);
+  const lower = policy.ctrl_lower.data, upper = policy.ctrl_upper.data;
+  const nu = lower.length, S = t.length;
+  const clamp = (u) => u.map((v, j) => Math.min(Math.max(v, lower[j]), upper[j]));
+  if (S === 0) return clamp(new Array(nu).fill(0));
+  if (S === 1) return clamp(p[0]);
+  let i = 0;  // the last node at or before `time` (bisect right, minus one)
+  while (i + 1 < S && t[i + 1] <= time) i++;
+  if (policy.interpolation === "ZERO") return clamp(p[i]);
+  i = Math.min(i, S - 2);
+  const span = t[i + 1] - t[i];
+  const s = Math.min(Math.max((time - t[i]) / span, 0), 1);
+  if (policy.interpolation === "LINEAR") return clamp(p[i].map((a, j) => (1 - s) * a + s * p[i + 1][j]));
+  const slope = (k, j) => {
+    const g = (a) => (p[a + 1][j] - p[a][j]) / (t[a + 1] - t[a]);
+    return k === 0 ? g(0) : k === S - 1 ? g(S - 2) : 0.5 * (g(k - 1) + g(k));
+  };
+  const s2 = s * s, s3 = s2 * s;
+  return clamp(p[i].map((a, j) => (2 * s3 - 3 * s2 + 1) * a + (s3 - 2 * s2 + s) * span * slope(i, j)
+    + (-2 * s3 + 3 * s2) * p[i + 1][j] + (s3 - s2) * span * slope(i + 1, j)));
+}
+
 async function main() {
   const created = await call("CreateAgent", { task_id: "cartpole", seed: 1 });
   const agent_id = created.agent_id;
@@ -37,11 +78,21 @@ async function main() {
     await call("SetState", { agent_id, state: { time: 0, qpos: [0.0, 3.0], qvel: [0.0, 0.0] } });
     const step = await call("PlannerStep", { agent_id, iterations: 5 });
     const { action } = await call("GetAction", { agent_id });
+    const later = 0.137;  // s, between the plan's nodes
+    const { action: action_later } = await call("GetAction", { agent_id, time: later });
+    const { policy } = await call("GetPolicy", { agent_id });
+    const oneCall = await call("SetState", {
+      agent_id, state: { time: 0, qpos: [0.0, 3.0], qvel: [0.0, 0.0] }, return_action: true });
     console.log(JSON.stringify({
       agent_id,
       iterations: step.stats.iterations,
       best_return: step.stats.best_return,
       action,
+      policy_iteration: policy.iteration,
+      policy_action: splineAction(policy, 0),
+      action_later,
+      policy_action_later: splineAction(policy, later),
+      set_state_action: oneCall.action,
     }));
   } finally {
     await call("CloseAgent", { agent_id });
