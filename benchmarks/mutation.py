@@ -104,9 +104,10 @@ MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
     "stream": ("server/streaming/server.py", ("test_stream_adapter",)),
     # What the client shares with the server (recede.protocol).
     "protocol.policy": ("proto/recede/protocol/policy.py",
-                        ("test_spline", "test_ilqg", "test_planners")),
+                        ("test_policy", "test_spline", "test_ilqg", "test_planners")),
     "protocol.messages": ("proto/recede/protocol/messages.py",
-                          ("test_wire", "test_service", "test_client")),
+                          ("test_wire", "test_policy", "test_service", "test_client")),
+    "protocol.quat": ("proto/recede/protocol/quat.py", ("test_quat", "test_policy")),
 }
 
 
