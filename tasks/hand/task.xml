@@ -5,8 +5,8 @@
     <numeric name="agent_planner" data="0"/>
     <numeric name="agent_horizon" data="0.3"/>
     <numeric name="agent_timestep" data="0.01"/>
-    <numeric name="sampling_trajectories" data="32"/>
-    <numeric name="sampling_spline_points" data="4"/>
+    <numeric name="sampling_trajectories" data="16"/>
+    <numeric name="sampling_spline_points" data="3"/>
     <numeric name="sampling_exploration" data="0.3"/>
     <!-- Task numerics: the goal counts as reached within this angle (rad); the cube counts as
          dropped below this height (m). -->
