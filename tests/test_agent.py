@@ -604,18 +604,19 @@ def test_stop_planning_lifts_the_cpu_reserve(agent):
     assert engine._ncpu == before
 
 
-@pytest.mark.parametrize("reserve", [0, 1])
+@pytest.mark.parametrize("reserve", [None, 0, 2])
 def test_background_planning_leaves_the_cpus_it_is_told_to(reserve, monkeypatch):
-    # By default the planner takes every CPU (plants call once per control step); a server for
-    # per-step clients keeps one for requests.
+    # By default the planner leaves one CPU to requests and the plant; a server whose plants
+    # run elsewhere may give it every CPU.
     from recede.server.engine.rollout import RolloutEngine
 
     seen = []
     original = RolloutEngine.reserve_cpus
     monkeypatch.setattr(RolloutEngine, "reserve_cpus",
                         lambda self, count: (seen.append(count), original(self, count))[1])
-    kwargs = {} if reserve == 0 else {"reserve_cpus": reserve}
+    kwargs = {} if reserve is None else {"reserve_cpus": reserve}
     agent = Agent(make_task(point_xml()), nthread=0, **kwargs)
+    reserve = 1 if reserve is None else reserve
     try:
         assert agent.reserve_cpus == reserve
         agent.start_planning()

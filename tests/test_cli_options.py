@@ -209,7 +209,7 @@ def test_serve_max_agents_option():
     assert bad.returncode == 2 and "--max-agents must be >= 1" in bad.stderr
 
 
-@pytest.mark.parametrize("given, expected", [((), 0), (("--reserve-cpus", "1"), 1)])
+@pytest.mark.parametrize("given, expected", [((), 1), (("--reserve-cpus", "0"), 0)])
 def test_serve_reserve_cpus_option(given, expected, monkeypatch):
     # The option reaches every agent the server creates (the CLI builds the server in process
     # here, so the agent behind the id can be read).
@@ -223,7 +223,7 @@ def test_serve_reserve_cpus_option(given, expected, monkeypatch):
         return built["server"]
 
     def serve(host, port, workers, max_agents, zenoh_config=None, server_id=None,
-              reserve_cpus=0):
+              reserve_cpus=None):
         server = create_server(host, port, workers, max_agents, zenoh_config=zenoh_config,
                                server_id=server_id, reserve_cpus=reserve_cpus)
         try:

@@ -187,8 +187,9 @@ class Agent:
         more), so requests are answered promptly. Keeping one on the project's 2-core machine
         (cartpole, BENCHMARKS.md) moved a SetState + GetAction round trip over gRPC from p50
         3.0-4.4 / p99 11-14 ms to p50 1.7-2.1 / p99 8.6-9.5 ms, for 25-35 % fewer iterations per
-        second; since plants evaluate the streamed policy and call once per control step, the
-        default keeps none (20-45 % more iterations per second live).
+        second. With plants that evaluate the streamed policy (one call per control step),
+        keeping none still ran fewer iterations per second on most tasks live, the plant
+        sharing the machine (see ``BACKGROUND_RESERVED_CPUS``).
         """
         if self._background is not None and not self._background.alive:
             self.stop_planning()  # an iteration failed: start over

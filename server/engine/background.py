@@ -11,12 +11,12 @@ from collections.abc import Callable
 log = logging.getLogger("recede.server")
 
 # CPUs background planning leaves to request handling by default (see Agent.start_planning).
-# None: plants evaluate the streamed policy and call once per control step, so the planner's
-# rollouts take every CPU (measured on 2 cores: 20-45 % more iterations/s on hand,
-# humanoid_stand and quadruped_flat in `recede bench live`, and younger plans). Clients that ask
-# for an action every physics step (MJPC's) answer faster with one CPU kept: `recede serve
-# --reserve-cpus 1`.
-BACKGROUND_RESERVED_CPUS = 0
+# Kept at one on the project's 2-core machine even though plants now call once per control step:
+# a full `recede bench live` with none kept ran fewer iterations/s on 8 of 11 tasks (particle
+# 436 -> 321, quadrotor 143 -> 122, walker 21 -> 18 over gRPC: the rollouts then compete with
+# the plant and the server's own threads) for no more successes. `recede serve --reserve-cpus 0`
+# gives the planner every CPU where the plant runs elsewhere.
+BACKGROUND_RESERVED_CPUS = 1
 
 
 class BackgroundPlanner:

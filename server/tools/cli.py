@@ -11,6 +11,7 @@ import traceback
 from collections.abc import Sequence
 from typing import NoReturn
 
+from recede.server.engine.background import BACKGROUND_RESERVED_CPUS
 from recede.server.engine.errors import RecedeError
 from recede.server.engine.spec import TaskSpecError
 
@@ -347,10 +348,10 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=50051, help="port (default 50051; 0 picks one)")
     p.add_argument("--workers", type=int, default=8, help="RPC worker threads (default 8)")
     p.add_argument("--max-agents", type=int, default=16, help="agents at once (default 16)")
-    p.add_argument("--reserve-cpus", type=int, default=0, metavar="N",
-                   help="CPUs an agent planning in the background leaves to requests (default "
-                   "0: plants that evaluate the streamed policy call once per control step; 1 "
-                   "answers clients that ask for every physics step's action faster)")
+    p.add_argument("--reserve-cpus", type=int, default=BACKGROUND_RESERVED_CPUS, metavar="N",
+                   help="CPUs an agent planning in the background leaves to requests and the "
+                   f"rest of the machine (default {BACKGROUND_RESERVED_CPUS}; 0 gives the "
+                   "planner every CPU, e.g. when the simulator runs elsewhere)")
     _task_paths(p)
     z = p.add_argument_group(
         "streaming", "Every agent's state, action, plan, traces, costs and stats are published "
