@@ -39,6 +39,9 @@ def summary(stream: str, message) -> str:
         return (f"iter {message.iterations}  best {message.best_return:.4g}  "
                 f"{message.iteration_seconds * 1e3:.2f} ms/iter  "
                 f"{message.iterations_per_second:.0f} it/s")
+    if stream == "policy":
+        age = f"  {message.age() * 1e3:.1f} ms old" if message.published else ""
+        return f"iter {message.iteration}  {message.kind.lower()}, {message.nu} action(s){age}"
     if stream == "status":
         return f"{message.level}: {message.message}"
     return ""

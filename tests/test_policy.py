@@ -465,3 +465,18 @@ def test_the_policy_clock_waits_for_an_iteration_that_is_finishing():
     timer.join()
     assert iteration == 2 and published <= time.time() and 0.04 < waited < 1.0
     assert clock.provenance(planner, initial) == (0, 0.0)  # now the previous policy
+
+
+def test_recede_watch_summarises_the_policy_stream():
+    # `recede watch` shows a policy sample's iteration, kind, size and age.
+    from recede.client.watch import summary
+
+    with Agent(make_task(point_xml()), nthread=0) as agent:
+        agent.planner_step(2)
+        published = shared.PublishedPolicy(agent.planner.policy, iteration=2,
+                                           published=time.time() - 0.25)
+        text = summary("policy", published)
+        assert text.startswith("iter 2  spline, 2 action(s)  ") and text.endswith(" ms old")
+        assert 240.0 <= float(text.split()[-3]) < 10_000.0
+        unplanned = summary("policy", shared.PublishedPolicy(agent.planner.policy))
+        assert unplanned == "iter 0  spline, 2 action(s)"
