@@ -147,6 +147,7 @@ class RemotePlant:
         self.background, self.realtime = background, realtime
         self.uses_policy = policy
         self._policy = None  # the server's policy, fetched after each control step's state
+        self._applied_age: float | None = None  # its age when last evaluated (s)
         self.calls = self.states_sent = 0
         self.answers = Answers()
         self.data = mujoco.MjData(self.model)
@@ -256,7 +257,7 @@ class RemotePlant:
             iterations are not known here); ``(None, None)`` asking ``GetAction`` per step, or
             before the first plan.
         """
-        return getattr(self, "_applied_age", None), None
+        return self._applied_age, None
 
     def step(self) -> State:
         """One plant step with the remote action (paced to real time if asked)."""

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_user_tasks import SLIDER_XML
 
 from recede.client import Agent, AgentError, start_server
 from recede.protocol.zenoh_config import free_loopback_port
@@ -116,21 +117,8 @@ def test_serve_on_a_zenoh_port_in_use_says_what_to_do():
 
 # -- a user task whose residual has the wrong shape ----------------------------------------------
 
-BAD_XML = """
-<mujoco model="badshape">
-  <worldbody>
-    <body name="mass"><joint name="x" type="slide" axis="1 0 0" damping="1"/>
-      <geom type="sphere" size="0.05"/></body>
-  </worldbody>
-  <actuator><motor name="push" joint="x" ctrlrange="-1 1"/></actuator>
-  <custom><numeric name="agent_horizon" data="0.3"/></custom>
-  <sensor>
-    <user name="Position" dim="1" user="0 1 0 10"/>
-    <user name="Control" dim="1" user="0 0.01 0 1"/>
-  </sensor>
-  <keyframe><key name="home" qpos="0.5"/></keyframe>
-</mujoco>
-"""
+# The user-task guide's slider (tests/test_user_tasks.py) under its own name.
+BAD_XML = SLIDER_XML.replace('model="slider"', 'model="badshape"')
 
 BAD_RESIDUAL = '''
 """A user task whose residual forgets its Control term."""

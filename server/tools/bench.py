@@ -105,8 +105,27 @@ def _cells(r: dict) -> list[str]:
             f"{r['final_cost']:.4g}", verdict]
 
 
-def _split(line: str) -> list[str]:
-    return [c.strip() for c in line.strip().strip("|").split("|")]
+def section_table(path: Path, begin: str, end: str) -> tuple[list[dict[str, str]], str]:
+    """The table of a marked markdown section as written, and the section's text.
+
+    Returns:
+        One dict per table row (header cell -> cell; a short row lacks the missing columns), and
+        the text between the markers ("" when the file or the section is missing).
+    """
+    text = path.read_text() if path.exists() else ""
+    if begin not in text or end not in text:
+        return [], ""
+    body = text.split(begin, 1)[1].split(end, 1)[0]
+    header, rows = None, []
+    for line in body.splitlines():
+        if not line.startswith("|") or set(line) <= set("|-: "):
+            continue
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if header is None:
+            header = cells
+        else:
+            rows.append(dict(zip(header, cells, strict=False)))
+    return rows, body
 
 
 def section_rows(path: Path, begin: str = BEGIN, end: str = END) -> dict[str, dict]:
@@ -116,20 +135,10 @@ def section_rows(path: Path, begin: str = BEGIN, end: str = END) -> dict[str, di
     date apart; a column the file lacks reads "-"), the date it ran on (its own column, else the
     section's "run on" date) and its line under "Success criteria as judged" (or None).
     """
-    text = path.read_text() if path.exists() else ""
-    if begin not in text or end not in text:
-        return {}
-    body = text.split(begin, 1)[1].split(end, 1)[0]
+    table, body = section_table(path, begin, end)
     run_on = re.search(r"run on (\d{4}-\d{2}-\d{2})", body)
-    header, rows = None, {}
-    for line in body.splitlines():
-        if not line.startswith("|") or set(line) <= set("|-: "):
-            continue
-        cells = _split(line)
-        if header is None:
-            header = cells
-            continue
-        row = dict(zip(header, cells, strict=False))  # short rows: '-'
+    rows = {}
+    for row in table:
         if "task" not in row:
             continue
         row_date = row.get("date", run_on.group(1) if run_on else "-").removesuffix(NEW)
@@ -140,6 +149,56 @@ def section_rows(path: Path, begin: str = BEGIN, end: str = END) -> dict[str, di
         if line.startswith("- ") and sep and task in rows:
             rows[task]["reason"] = reason
     return rows
+
+
+def task_names(items: Sequence[str], command: str) -> tuple[list[str], list[str]] | None:
+    """The task names a bench's ``--tasks`` gives, and the paths among them.
+
+    A path (a folder, a ``.py`` file) loads the user's tasks from it; a name is matched
+    case-insensitively. An unknown name is reported on stderr (as ``command``) and gives None.
+    """
+    from recede.server.engine.registry import add_tasks
+
+    names, paths = [], []
+    for item in items:
+        if os.path.sep in item or item.endswith(".py") or Path(item).is_dir():
+            names += add_tasks(item)
+            paths.append(item)
+        else:
+            names.append(item)
+    known = {n.lower(): n for n in task_definitions()}
+    unknown = [n for n in names if n.lower() not in known]
+    if unknown:
+        print(f"{command}: unknown task(s) {', '.join(unknown)}; tasks: "
+              f"{', '.join(sorted(known.values()))}", file=sys.stderr)
+        return None
+    return [known[n.lower()] for n in names], paths
+
+
+def publish(section: Sequence[str], kept: int, output: str, json_path: str, payload: dict,
+            begin: str = BEGIN, end: str = END) -> None:
+    """Prints a bench's new rows, then writes its section and its JSON file (where given).
+
+    Args:
+        section: the markdown section (:func:`markdown`'s lines).
+        kept: how many rows of earlier runs are in it (then only the new rows are printed).
+        output: the markdown file ("" to skip).
+        json_path: the JSON file ("" to skip).
+        payload: what the JSON file holds.
+        begin: the marker line that opens the section.
+        end: the marker line that closes it.
+    """
+    table = [line for line in section if line.startswith("|")]
+    print("\n".join(table[:2] + [line for line in table[2:] if NEW in line or not kept]))
+    if kept:
+        print(f"(kept {kept} row(s) of earlier runs)")
+    if output:
+        write_section(Path(output), section, begin, end)
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(payload, indent=2) + "\n")
+    if output or json_path:
+        print(f"wrote {' and '.join(x for x in (output, json_path) if x)}", file=sys.stderr)
 
 
 def markdown(rows: Sequence[dict], host: dict, date: str,
@@ -203,21 +262,10 @@ def write_section(path: Path, lines: Sequence[str], begin: str = BEGIN, end: str
 
 def main(args) -> int:
     """``recede bench tasks`` (see ``recede bench tasks --help``)."""
-    from recede.server.engine.registry import add_tasks
-
-    names = []
-    for item in args.tasks:
-        if os.path.sep in item or item.endswith(".py") or Path(item).is_dir():
-            names += add_tasks(item)  # a path: load the user's tasks and bench them
-        else:
-            names.append(item)
-    known = {n.lower(): n for n in task_definitions()}
-    unknown = [n for n in names if n.lower() not in known]
-    if unknown:
-        print(f"recede bench: unknown task(s) {', '.join(unknown)}; tasks: "
-              f"{', '.join(sorted(known.values()))}", file=sys.stderr)
+    given = task_names(args.tasks, "recede bench")
+    if given is None:
         return 2
-    names = [known[n.lower()] for n in names]
+    names = given[0]
     rows = bench_tasks(names or None, args.duration, args.iterations, args.seed)
     host, date = machine(), time.strftime("%Y-%m-%d")
     for r in rows:
@@ -233,18 +281,8 @@ def main(args) -> int:
         kept = {t: r for t, r in section_rows(Path(args.output)).items() if t not in fresh}
     kept.update({r["task"]: r for r in earlier if r["task"] not in kept})
     section = markdown(rows, host, date, kept=list(kept.values()))
-    table = [line for line in section if line.startswith("|")]
-    print("\n".join(table[:2] + [line for line in table[2:] if NEW in line or not kept]))
-    if kept:
-        print(f"(kept {len(kept)} row(s) of earlier runs)")
-    if args.output:
-        write_section(Path(args.output), section)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        merged = sorted(earlier + rows, key=lambda r: r["task"])
-        Path(args.json).write_text(json.dumps({"machine": host, "date": date, "tasks": merged},
-                                              indent=2) + "\n")
-    if args.output or args.json:
-        print(f"wrote {' and '.join(x for x in (args.output, args.json) if x)}", file=sys.stderr)
+    merged = sorted(earlier + rows, key=lambda r: r["task"])
+    publish(section, len(kept), args.output, args.json,
+            {"machine": host, "date": date, "tasks": merged})
     failed = [r["task"] for r in rows if r["success"] is False]
     return 1 if failed else 0

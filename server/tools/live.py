@@ -5,11 +5,12 @@ on a free loopback port), and a local plant of the task runs from its ``home`` k
 to the wall clock, twice, each time with its own agent on that server:
 
 * ``grpc``: :class:`recede.client.loop.RemotePlant` with background planning
-  (``background=True, realtime=True``): SetState once per control step, GetAction at every
-  physics step; what ``recede demo TASK --server ADDRESS --background --realtime`` runs.
+  (``background=True, realtime=True``): SetState and GetPolicy once per control step, the
+  policy evaluated at the plant every physics step; what ``recede demo TASK --server ADDRESS
+  --background --realtime`` runs.
 * ``zenoh``: :class:`recede.client.bridge.ZenohPlant` (``realtime=True``): the state published
-  on ``in/state`` at every physics step, the latest action received applied; what ``recede demo
-  TASK --server ADDRESS --zenoh --realtime`` runs.
+  on ``in/state`` once per control step, the newest policy from the ``policy`` stream evaluated
+  every physics step; what ``recede demo TASK --server ADDRESS --zenoh --realtime`` runs.
 
 Both are driven by :func:`recede.server.tools.demo.run_closed_loop`, so success is the task's
 own criterion, judged as in ``recede demo``. Per run it records:
@@ -20,11 +21,11 @@ own criterion, judged as in ``recede demo``. Per run it records:
   server ran during the run (``GetPlannerStats`` before and after);
 * ``plan_age``: how old the plan is whose action the plant applies, p50/p99 in ms and, where it
   can be known, in iterations (how many newer iterations had already finished). See
-  :class:`PlanAge`: over Zenoh the applied action is matched to its ``ActionSample``, which names
-  the iteration whose policy gave it; over gRPC GetAction evaluates the newest policy, so the age
-  is the time since the newest iteration finished (``stats`` samples, observed over Zenoh). Both
-  are lower bounds, by the stream's latency (well under a millisecond on loopback). A plant that
-  knows which policy it applied (``plan_age()``) is measured by itself instead;
+  :class:`PlanAge`: the plants evaluate a policy that carries its publish time and report its
+  age when they apply it (``plan_age()``). A plant asking for each action (``--action-per-step``
+  plants) is measured from the streams instead: over Zenoh its action matched to its
+  ``ActionSample``, which names the iteration; over gRPC the time since the newest iteration
+  finished (``stats`` samples), a lower bound by the stream's latency;
 * ``round_trips_per_physics_step``: requests the plant waited on an answer for during the run
   (gRPC calls, the demo's once-per-control-step record included, and Zenoh answers it awaited:
   none in real time), per physics step; ``states_sent_per_physics_step``: states it sent, over
@@ -540,23 +541,13 @@ def _cells(r: dict) -> list[str]:
 
 def section_rows(path: Path) -> dict[tuple[str, str], dict]:
     """The live section's rows as written: ``(task, transport) -> {"cells", "date", "reason"}``."""
-    text = path.read_text() if path.exists() else ""
-    if BEGIN not in text or END not in text:
-        return {}
-    body = text.split(BEGIN, 1)[1].split(END, 1)[0]
-    header, rows = None, {}
-    for line in body.splitlines():
-        if not line.startswith("|") or set(line) <= set("|-: "):
-            continue
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if header is None:
-            header = cells
-            continue
-        row = dict(zip(header, cells, strict=False))
-        if "task" in row and "transport" in row:
-            rows[(row["task"], row["transport"])] = {
+    from recede.server.tools.bench import section_table
+
+    table, body = section_table(path, BEGIN, END)
+    rows = {(row["task"], row["transport"]): {
                 "cells": [row.get(c, "-") for c in COLUMNS[:-1]],
                 "date": row.get("date", "-").removesuffix(NEW), "reason": None}
+            for row in table if "task" in row and "transport" in row}
     for line in body.splitlines():
         m = re.match(r"- (\S+) \((\w+)\): (.*)$", line)
         if m and (m.group(1), m.group(2)) in rows:
@@ -588,9 +579,10 @@ def markdown(rows: Sequence[dict], host: dict, date: str, seed: int = 0,
         "wall clock: over `grpc` with background planning (`RemotePlant(background=True, "
         "realtime=True)`, as `recede demo --background --realtime`) and over `zenoh` "
         "(`ZenohPlant(realtime=True)`, as `recede demo --zenoh --realtime`). Iterations are the "
-        "server's during the run; plan age is the age of the plan whose action is applied (over "
-        "zenoh matched to its action sample's iteration; over grpc the time since the newest "
-        "iteration, its age in iterations not measured: `-`); "
+        "server's during the run; plan age is the age of the plan whose action is applied: the "
+        "plants evaluate the server's streamed policy and report the time since it was "
+        "published (a plant asking for each action is matched to the streams instead; its age "
+        "in iterations is measured over zenoh only, else `-`); "
         "round trips are gRPC calls (and Zenoh answers the plant waited for, none in real time) "
         "per physics step, states sent are over either transport; server CPU is the server "
         "process's CPU time over wall time (2.00 = both cores). Target (issue 12): every task "
@@ -613,23 +605,15 @@ def markdown(rows: Sequence[dict], host: dict, date: str, seed: int = 0,
 
 def main(args) -> int:
     """``recede bench live`` (see ``recede bench live --help``)."""
-    from recede.server.engine.registry import add_tasks, task_definitions
-    from recede.server.tools.bench import machine, write_section
+    from recede.server.engine.registry import task_definitions
+    from recede.server.tools.bench import machine, publish, task_names
 
-    names, server_args = [], []
-    for item in args.tasks:
-        if os.path.sep in item or item.endswith(".py") or Path(item).is_dir():
-            names += add_tasks(item)  # a path: the plant loads it here, the server there
-            server_args += ["--tasks", item]
-        else:
-            names.append(item)
-    known = {n.lower(): n for n in task_definitions()}
-    unknown = [n for n in names if n.lower() not in known]
-    if unknown:
-        print(f"recede bench live: unknown task(s) {', '.join(unknown)}; tasks: "
-              f"{', '.join(sorted(known.values()))}", file=sys.stderr)
+    given = task_names(args.tasks, "recede bench live")
+    if given is None:
         return 2
-    names = [known[n.lower()] for n in names] or sorted(known)
+    # A path: the plant loads its tasks here, the server there.
+    names = given[0] or sorted(task_definitions())
+    server_args = [arg for path in given[1] for arg in ("--tasks", path)]
     subset = bool(args.tasks)
     transports = TRANSPORTS if args.transport == "both" else (args.transport,)
     print(f"recede bench live: {len(names)} task(s) over {' and '.join(transports)}, in real "
@@ -650,19 +634,9 @@ def main(args) -> int:
         kept = {k: r for k, r in section_rows(Path(args.output)).items() if k not in fresh}
     kept.update({(r["task"], r["transport"]): r for r in earlier})  # the JSON has every field
     section = markdown(rows, host, date, args.seed, kept=list(kept.values()))
-    table = [line for line in section if line.startswith("|")]
-    print("\n".join(table[:2] + [line for line in table[2:] if NEW in line or not kept]))
-    if kept:
-        print(f"(kept {len(kept)} row(s) of earlier runs)")
-    if args.output:
-        write_section(Path(args.output), section, BEGIN, END)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        merged = sorted(earlier + rows, key=lambda r: (r["task"], r["transport"]))
-        Path(args.json).write_text(json.dumps(
-            {"machine": host, "date": date, "seed": args.seed, "runs": merged}, indent=2) + "\n")
-    if args.output or args.json:
-        print(f"wrote {' and '.join(x for x in (args.output, args.json) if x)}", file=sys.stderr)
+    merged = sorted(earlier + rows, key=lambda r: (r["task"], r["transport"]))
+    publish(section, len(kept), args.output, args.json,
+            {"machine": host, "date": date, "seed": args.seed, "runs": merged}, BEGIN, END)
     failed = [f"{r['task']} ({r['transport']})" for r in rows if r["success"] is False]
     if failed:
         print(f"recede bench live: failed: {', '.join(failed)}", file=sys.stderr)
