@@ -12,6 +12,9 @@
    Target: at most 1 ms of overhead.
 3. The server's resident memory idle, with 1 and with 20 cartpole agents. Targets: at most
    200 MB idle and 5 MB per small agent.
+4. N = 1, 2, 4, 8 cartpole agents planning in the background on one server, with the default
+   CPU reserve and with none: their total iterations/s, and GetAction p50/p99 from a client
+   (issue 12). Target: GetAction p99 <= 3 ms with 8 agents planning.
 """
 
 from __future__ import annotations
@@ -96,6 +99,40 @@ def _policy_times(agent: RemoteAgent, n: int) -> tuple[np.ndarray, np.ndarray]:
     return fetch, evaluate
 
 
+AGENT_COUNTS = (1, 2, 4, 8)
+
+
+def _many_agents(n: int, reserve_cpus: int, calls: int) -> dict:
+    """``n`` cartpole agents plan in the background; GetAction times on the first one."""
+    process, address = start_server("--max-agents", "32", "--no-zenoh",
+                                    "--reserve-cpus", str(reserve_cpus))
+    try:
+        agents = [RemoteAgent("cartpole", server_address=address) for _ in range(n)]
+        for a in agents:
+            a.start_planning()
+        time.sleep(1.0)  # every agent past its first iterations
+        times = np.empty(calls)
+        for i in range(calls):
+            t0 = time.perf_counter()
+            agents[0].get_action()
+            times[i] = time.perf_counter() - t0
+        rate = sum(a.planner_stats().iterations_per_second for a in agents)
+        for a in agents:
+            a.close()
+    finally:
+        process.terminate()
+        process.wait(timeout=10)
+    return {"agents": n, "reserve_cpus": reserve_cpus, "iterations_per_second": rate,
+            "get_action_p50_ms": 1e3 * float(np.percentile(times, 50)),
+            "get_action_p99_ms": 1e3 * float(np.percentile(times, 99))}
+
+
+def bench_many_agents(quick: bool = False) -> list[dict]:
+    """The N-agents table, with the default reserve (1 CPU) and with none."""
+    calls = 300 if quick else 1000
+    return [_many_agents(n, reserve, calls) for reserve in (1, 0) for n in AGENT_COUNTS]
+
+
 def bench_server(quick: bool = False) -> dict:
     """Runs the three measurements against a fresh server subprocess."""
     n = 300 if quick else 2000
@@ -171,6 +208,7 @@ def bench_server(quick: bool = False) -> dict:
         "rss_per_agent_mb": (twenty_mb - one_mb) / 19.0,
         "round_trips": n,
     })
+    results["many_agents"] = bench_many_agents(quick)
     return results
 
 
@@ -211,7 +249,26 @@ def markdown(r: dict) -> list[str]:
         f"{r['round_trips']} round trips per case (the idle empty RPC, two-call and one-call "
         "cases in 4 alternating blocks); each agent runs one iteration before memory is read.",
         "",
+        *_many_agents_markdown(r["many_agents"]),
     ]
+
+
+def _many_agents_markdown(rows: list[dict]) -> list[str]:
+    out = [
+        "### Many agents planning at once (cartpole, one server)",
+        "",
+        "Every agent plans in the background; a client times GetAction on the first (1 s after "
+        "the start, a fresh server per row). The agents' iterations share the server's planning "
+        "threads, one per CPU not reserved. Target: GetAction p99 <= 3 ms with 8 agents.",
+        "",
+        "| CPUs reserved | agents | total iterations/s | GetAction p50 / p99 (ms) |",
+        "|---|---|---|---|",
+    ]
+    for row in rows:
+        out.append(f"| {row['reserve_cpus']} | {row['agents']} | "
+                   f"{row['iterations_per_second']:.0f} | {row['get_action_p50_ms']:.2f} / "
+                   f"{row['get_action_p99_ms']:.2f} |")
+    return [*out, ""]
 
 
 def main() -> int:

@@ -605,25 +605,34 @@ def test_stop_planning_lifts_the_cpu_reserve(agent):
 
 
 @pytest.mark.parametrize("reserve", [None, 0, 2])
-def test_background_planning_leaves_the_cpus_it_is_told_to(reserve, monkeypatch):
+def test_background_planning_leaves_the_cpus_it_is_told_to(reserve):
     # By default the planner leaves one CPU to requests and the plant; a server whose plants
-    # run elsewhere may give it every CPU.
-    from recede.server.engine.rollout import RolloutEngine
+    # run elsewhere may give it every CPU. Read during an iteration, on the planning thread.
+    from recede.server.engine.rollout import available_cpus
 
-    seen = []
-    original = RolloutEngine.reserve_cpus
-    monkeypatch.setattr(RolloutEngine, "reserve_cpus",
-                        lambda self, count: (seen.append(count), original(self, count))[1])
     kwargs = {} if reserve is None else {"reserve_cpus": reserve}
-    agent = Agent(make_task(point_xml()), nthread=0, **kwargs)
+    agent = Agent(make_task(point_xml()), nthread=None, **kwargs)
     reserve = 1 if reserve is None else reserve
+    engine = agent.planner.problem.engine
+    full = engine._ncpu
+    seen = []
+
+    class During(_IterationCounter):
+        def on_iteration(self, agent, stats):
+            seen.append(engine._ncpu)
+            super().on_iteration(agent, stats)
+
+    counter = During(2)
+    agent.add_listener(counter)
     try:
         assert agent.reserve_cpus == reserve
         agent.start_planning()
+        assert counter.reached.wait(_BACKGROUND_DEADLINE_S)
         agent.stop_planning()
+        assert set(seen) == {min(max(1, available_cpus() - reserve), full)}
+        assert engine._ncpu == full  # stopping lifts the reserve
     finally:
         agent.close()
-    assert seen == [reserve, 0]
     for bad in (-1, 1.5, None):
         with pytest.raises(InvalidArgumentError, match="reserve_cpus: expected an integer >= 0"):
             Agent(make_task(point_xml()), nthread=0, reserve_cpus=bad)
@@ -873,7 +882,8 @@ def test_background_thread_rate_and_error(agent, monkeypatch):
         assert probe.reached.wait(_BACKGROUND_DEADLINE_S)
     finally:
         agent.stop_planning()
-    assert seen[1] == (1.0, "recede-planner", True, None)
+    rate, name, daemon, error = seen[1]
+    assert (rate, daemon, error) == (1.0, True, None) and name.startswith("recede-planner-")
 
 
 @pytest.mark.parametrize("count", [1000, 1501])
@@ -894,9 +904,8 @@ def test_background_failure_is_logged_and_ends_planning(agent, monkeypatch, capl
     monkeypatch.setattr(agent, "planner_step", planner_step)
     agent.start_planning()
     background = agent._background
-    background._thread.join(_BACKGROUND_DEADLINE_S)
+    assert background.join(_BACKGROUND_DEADLINE_S)
     try:
-        assert not background._thread.is_alive()
         assert background.error is failure and background.rate() == float(count)
         assert not agent.planning
         assert "background planning stopped: an iteration failed" in caplog.text

@@ -35,7 +35,12 @@ from collections.abc import Mapping, Sequence
 import mujoco
 import numpy as np
 
-from recede.server.engine.background import BACKGROUND_RESERVED_CPUS, BackgroundPlanner
+from recede.server.engine.background import (
+    BACKGROUND_RESERVED_CPUS,
+    BackgroundPlanner,
+    PlanningScheduler,
+    shared_scheduler,
+)
 from recede.server.engine.cost import term_values
 from recede.server.engine.errors import InvalidArgumentError
 from recede.server.engine.listeners import AgentListener, Listeners
@@ -66,7 +71,9 @@ class Agent:
         seed: seeds the planner's and the transition's random generators.
         nthread: rollout threads (None chooses by timing; see :class:`RolloutEngine`).
         reserve_cpus: CPUs background planning leaves free for requests (see
-            :meth:`start_planning`).
+            :meth:`start_planning`); ignored when ``scheduler`` is given.
+        scheduler: the threads that run background planning; by default the process's
+            scheduler for ``reserve_cpus``, shared with every agent that leaves as many.
 
     Raises:
         NotFoundError: unknown task or planner.
@@ -82,6 +89,7 @@ class Agent:
         seed: int = 0,
         nthread: int | None = None,
         reserve_cpus: int = BACKGROUND_RESERVED_CPUS,
+        scheduler: PlanningScheduler | None = None,
     ):
         self.task = load_task(task) if isinstance(task, str) else task
         self.model = self.task.model
@@ -94,7 +102,9 @@ class Agent:
         if not (isinstance(reserve_cpus, int) and reserve_cpus >= 0):
             raise InvalidArgumentError(
                 f"reserve_cpus: expected an integer >= 0, got {reserve_cpus}")
-        self.reserve_cpus = reserve_cpus
+        self._scheduler = scheduler if scheduler is not None else shared_scheduler(reserve_cpus)
+        self.reserve_cpus = self._scheduler.reserve_cpus
+        self._reserved = 0  # CPUs the planner's rollouts leave to others now
         self._lock = threading.RLock()  # plant data, state and config
         self._plan_lock = threading.Lock()  # planner iterations
         self._stats: IterationStats | None = None
@@ -130,6 +140,7 @@ class Agent:
         self.stop_planning()
         with self._plan_lock, self._lock:
             self._build_planner(planner, settings, self._seed.spawn(1)[0])
+            self._reserved = 0
             self.planner.reset(self._data.ctrl.copy() if self.model.nu else None)
             self._stats = None
         if background:
@@ -181,28 +192,40 @@ class Agent:
         return self._background is not None and self._background.alive
 
     def start_planning(self) -> None:
-        """Plans continuously in a background thread from the latest state (idempotent).
+        """Plans continuously in the background from the latest state (idempotent).
 
-        While it plans, its rollouts leave :attr:`reserve_cpus` CPUs free (on machines with
-        more), so requests are answered promptly. Keeping one on the project's 2-core machine
-        (cartpole, BENCHMARKS.md) moved a SetState + GetAction round trip over gRPC from p50
-        3.0-4.4 / p99 11-14 ms to p50 1.7-2.1 / p99 8.6-9.5 ms, for 25-35 % fewer iterations per
-        second. With plants that evaluate the streamed policy (one call per control step),
+        The iterations run on the agent's :class:`PlanningScheduler`, in turn with those of
+        every other agent planning on it, so at most its ``threads`` iterations run at once
+        however many agents plan. Its rollouts leave :attr:`reserve_cpus` CPUs free (on machines
+        with more), so requests are answered promptly. Keeping one on the project's 2-core
+        machine (cartpole, BENCHMARKS.md) moved a SetState + GetAction round trip over gRPC from
+        p50 3.0-4.4 / p99 11-14 ms to p50 1.7-2.1 / p99 8.6-9.5 ms, for 25-35 % fewer iterations
+        per second. With plants that evaluate the streamed policy (one call per control step),
         keeping none still ran fewer iterations per second on most tasks live, the plant
         sharing the machine (see ``BACKGROUND_RESERVED_CPUS``).
         """
         if self._background is not None and not self._background.alive:
             self.stop_planning()  # an iteration failed: start over
         if self._background is None:
-            self.planner.problem.engine.reserve_cpus(self.reserve_cpus)
-            self._background = BackgroundPlanner(self.planner_step)
+            self._background = self._scheduler.submit(self._background_iteration)
+
+    def _background_iteration(self, reserve: int) -> None:
+        """One background iteration whose rollouts leave ``reserve`` CPUs to others."""
+        if reserve != self._reserved:
+            with self._plan_lock:
+                self.planner.problem.engine.reserve_cpus(reserve)
+                self._reserved = reserve
+        self.planner_step()
 
     def stop_planning(self) -> None:
         """Stops background planning and waits for the running iteration (idempotent)."""
         background, self._background = self._background, None
         if background is not None:
             background.stop()
-            self.planner.problem.engine.reserve_cpus(0)
+            if self._reserved:
+                with self._plan_lock:
+                    self.planner.problem.engine.reserve_cpus(0)
+                    self._reserved = 0
 
     @property
     def iterations_per_second(self) -> float:

@@ -349,9 +349,10 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=8, help="RPC worker threads (default 8)")
     p.add_argument("--max-agents", type=int, default=16, help="agents at once (default 16)")
     p.add_argument("--reserve-cpus", type=int, default=BACKGROUND_RESERVED_CPUS, metavar="N",
-                   help="CPUs an agent planning in the background leaves to requests and the "
-                   f"rest of the machine (default {BACKGROUND_RESERVED_CPUS}; 0 gives the "
-                   "planner every CPU, e.g. when the simulator runs elsewhere)")
+                   help="CPUs background planning leaves to requests and the rest of the "
+                   "machine; all agents' iterations share the others, one planning thread per "
+                   f"CPU (default {BACKGROUND_RESERVED_CPUS}; 0 gives the planners every CPU, "
+                   "e.g. when the simulator runs elsewhere)")
     _task_paths(p)
     z = p.add_argument_group(
         "streaming", "Every agent's state, action, plan, traces, costs and stats are published "

@@ -121,7 +121,8 @@ def create_server(host: str = "127.0.0.1", port: int = 0, workers: int = 8,
         workers: RPC worker threads.
         max_agents: agents the server may hold at once.
         nthread: rollout threads per agent (None chooses by timing).
-        reserve_cpus: CPUs an agent planning in the background leaves to requests.
+        reserve_cpus: CPUs background planning leaves to requests; every agent's iterations
+            share the others (see :class:`~recede.server.engine.background.PlanningScheduler`).
         zenoh_config: a ``zenoh.Config`` to stream agents with
             (:mod:`recede.protocol.zenoh_config`); None: no streaming.
         server_id: the ``<server>`` chunk of stream keys (default: the host name).
