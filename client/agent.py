@@ -15,6 +15,7 @@ compiled (mjb), and :meth:`Agent.best_trajectory` reads as MJPC's dict (``traj["
 from __future__ import annotations
 
 import contextlib
+import os
 import subprocess
 import sys
 import tempfile
@@ -25,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import grpc
 import numpy as np
 
+from recede.client.channel import TOKEN_ENV, Pem, open_channel
 from recede.protocol.messages import (
     array,
     parameter_message,
@@ -144,7 +146,7 @@ def _state(message: pb.State) -> State:
     )
 
 
-def start_server(*args: str) -> tuple[subprocess.Popen, str]:
+def start_server(*args: str, token: str | None = None) -> tuple[subprocess.Popen, str]:
     """Starts ``recede serve`` on a free loopback port; returns the process and its address.
 
     Its Zenoh peer listens on a free loopback port too (``GetServerInfo`` says which), unless
@@ -152,14 +154,19 @@ def start_server(*args: str) -> tuple[subprocess.Popen, str]:
 
     Args:
         *args: more ``recede serve`` options, e.g. ``"--max-agents", "32"`` or ``"--no-zenoh"``.
+        token: the token the server will require (None: none, whatever ``$RECEDE_TOKEN`` says
+            in this process: a private server must not demand a token its client lacks).
     """
     if not any(a.startswith(("--no-zenoh", "--zenoh-port", "--zenoh-config")) for a in args):
         args = ("--zenoh-port", "0", *args)
     # The server's log goes to a file, not a pipe nobody reads (a full pipe would block it).
     log = tempfile.TemporaryFile(mode="w+")
+    env = {k: v for k, v in os.environ.items() if k != TOKEN_ENV}
+    if token is not None:
+        env[TOKEN_ENV] = token  # in the environment, not in argv where `ps` shows it
     proc = subprocess.Popen(
         [sys.executable, "-m", "recede.server.tools.cli", "serve", "--port", "0", *args],
-        stdout=subprocess.PIPE, stderr=log, text=True,
+        stdout=subprocess.PIPE, stderr=log, text=True, env=env,
     )
     seen = []
     for line in proc.stdout:
@@ -193,11 +200,21 @@ class Agent(contextlib.AbstractContextManager):
         connect_timeout: how long to wait for the server at ``server_address`` to answer (s;
             default 2). Raise it to wait for a server that is still starting; a private server
             (no ``server_address``) is waited for up to ``timeout``.
+        token: the bearer token of a server started with ``--token-file`` or
+            ``$RECEDE_TOKEN`` (sent as ``authorization: Bearer <token>`` on every call).
+        root_certificates: CA certificates (PEM bytes or a file path) that signed the server's
+            TLS certificate; giving them connects with TLS.
+        tls: connect with TLS even without ``root_certificates`` (the system's CAs).
+        private_key: the client's key (PEM bytes or a path), for a server with
+            ``--tls-client-ca`` (mutual TLS).
+        certificate_chain: the client's certificate (PEM bytes or a path), with
+            ``private_key``.
 
     Raises:
         AgentError: no server answered (``UNAVAILABLE``), or the server rejected the agent
             (unknown task, bad settings, a model that breaks the task specification, ...).
-        ValueError: neither ``task_id`` nor ``agent_id``, or both ``model`` and ``model_xml``.
+        ValueError: neither ``task_id`` nor ``agent_id``, both ``model`` and ``model_xml``, or
+            a certificate that cannot be read.
     """
 
     def __init__(
@@ -213,6 +230,11 @@ class Agent(contextlib.AbstractContextManager):
         model_xml: str | None = None,
         timeout: float = DEFAULT_TIMEOUT,
         connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
+        token: str | None = None,
+        root_certificates: Pem | None = None,
+        tls: bool | None = None,
+        private_key: Pem | None = None,
+        certificate_chain: Pem | None = None,
     ):
         if model is not None and model_xml is not None:
             raise ValueError("give model or model_xml, not both")
@@ -220,19 +242,33 @@ class Agent(contextlib.AbstractContextManager):
         self.timeout = timeout
         self._process = None
         if server_address is None:
-            self._process, server_address = start_server()
+            self._process, server_address = start_server(token=token)
             connect_timeout = max(connect_timeout, timeout)  # it listens already
         self.server_address = server_address
-        self._channel = grpc.insecure_channel(server_address)
+        self._channel = None
+        try:
+            self._channel = open_channel(
+                server_address, token=token, root_certificates=root_certificates, tls=tls,
+                private_key=private_key, certificate_chain=certificate_chain)
+        except ValueError:
+            self.close()
+            raise
         try:
             grpc.channel_ready_future(self._channel).result(timeout=connect_timeout)
         except grpc.FutureTimeoutError:
             self.close()
+            if root_certificates is not None or tls:
+                hint = ("did the TLS handshake fail? root_certificates= must have signed the "
+                        "server's certificate, and a server with --tls-client-ca wants "
+                        "private_key= and certificate_chain=")
+            else:
+                hint = ("is `recede serve` running there? a server with TLS needs "
+                        "root_certificates=; pass connect_timeout= to wait longer for one that "
+                        "is starting")
             raise AgentError(
                 grpc.StatusCode.UNAVAILABLE,
                 f"no recede server answered at {server_address} within {connect_timeout:g} s "
-                "(is `recede serve` running there? pass connect_timeout= to wait longer for one "
-                "that is starting)") from None
+                f"({hint})") from None
         self._stub = agent_pb2_grpc.AgentStub(self._channel)
         self._owned = agent_id is None
         if agent_id is None:

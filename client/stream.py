@@ -285,13 +285,20 @@ class Streams(contextlib.AbstractContextManager):
         config_file: a Zenoh JSON5 config instead (e.g. client mode to a router).
         server: the server id (default ``*``: any server).
         session: an already open session to use (not closed by :meth:`close`).
+        tls_ca: CA certificates (PEM file) that signed a ``tls/`` endpoint's certificate.
+        user: the Zenoh user name, for a router that authenticates users (``usrpwd``).
+        password: that user's password.
     """
 
     def __init__(self, connect: str | None = None, *, config_file: str | Path | None = None,
-                 server: str = "*", session=None):
+                 server: str = "*", session=None, tls_ca: str | Path | None = None,
+                 user: str | None = None, password: str | None = None):
         self._own = session is None
-        self.session = session if session is not None else open_session(
-            client_config(connect, config_file))
+        if session is None:
+            config = client_config(connect, config_file)
+            secure_client_config(config, tls_ca=tls_ca, user=user, password=password)
+            session = open_session(config)
+        self.session = session
         self.server = server
         self._subscriptions: list[Subscription] = []
         self._publishers: dict[str, object] = {}
@@ -386,6 +393,37 @@ class Streams(contextlib.AbstractContextManager):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def secure_client_config(config, *, tls_ca: str | Path | None = None, user: str | None = None,
+                         password: str | None = None):
+    """Adds a TLS root CA and Zenoh user credentials to a ``zenoh.Config`` (in place).
+
+    Args:
+        config: the config (``recede.protocol.zenoh_config.client_config``'s).
+        tls_ca: CA certificates (PEM file) to trust for ``tls/`` endpoints.
+        user: user name for a router's ``usrpwd`` authentication (with ``password``).
+        password: its password.
+
+    Returns:
+        ``config``.
+
+    Raises:
+        ValueError: ``user`` without ``password`` or the other way round, or no such CA file.
+    """
+    import json
+
+    if (user is None) != (password is None):
+        raise ValueError("Zenoh credentials need both a user and a password")
+    if tls_ca is not None:
+        if not Path(tls_ca).is_file():
+            raise ValueError(f"--tls-ca: no such file: {tls_ca}")
+        config.insert_json5("transport/link/tls/root_ca_certificate",
+                            json.dumps(str(Path(tls_ca).resolve())))
+    if user is not None:
+        config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    return config
 
 
 def state_message(time: float | None = None, **arrays) -> pb.State:

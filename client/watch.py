@@ -9,10 +9,12 @@ and vanish with their liveliness tokens. On a terminal the view redraws in place
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 import time as _time
 from collections import defaultdict
+from pathlib import Path
 
 from recede.client.stream import Received, Streams
 from recede.protocol.streams import OUTPUT_STREAMS, ROOT
@@ -103,6 +105,28 @@ class Board:
         return "\n".join(lines), counts
 
 
+#: Where ``recede watch`` reads its Zenoh password from without ``--zenoh-password-file``.
+PASSWORD_ENV = "RECEDE_ZENOH_PASSWORD"
+
+
+def zenoh_password(path: str | None) -> str | None:
+    """The Zenoh password: the file's first line (stripped), else ``$RECEDE_ZENOH_PASSWORD``.
+
+    Raises:
+        ValueError: the file cannot be read or is empty.
+    """
+    if path is None:
+        return os.environ.get(PASSWORD_ENV) or None
+    try:
+        password = Path(path).read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"--zenoh-password-file {path}: cannot read it: "
+                         f"{getattr(e, 'strerror', None) or e}") from None
+    if not password:
+        raise ValueError(f"--zenoh-password-file {path}: the password is empty")
+    return password
+
+
 def watch(args: argparse.Namespace) -> int:
     """Runs ``recede watch`` (see ``recede watch --help``)."""
     streams = tuple(args.key) or OUTPUT_STREAMS
@@ -114,9 +138,24 @@ def watch(args: argparse.Namespace) -> int:
     if not args.interval > 0:
         print("recede watch: --interval must be > 0", file=sys.stderr)
         return 2
+    try:
+        password = zenoh_password(getattr(args, "zenoh_password_file", None))
+    except ValueError as e:
+        print(f"recede watch: {e}", file=sys.stderr)
+        return 2
+    user = getattr(args, "zenoh_user", None)
+    if (user is None) != (password is None):
+        print("recede watch: --zenoh-user needs a password (--zenoh-password-file or "
+              f"${PASSWORD_ENV}), and a password needs --zenoh-user", file=sys.stderr)
+        return 2
+    tls_ca = getattr(args, "tls_ca", None)
+    if tls_ca is not None and not Path(tls_ca).is_file():
+        print(f"recede watch: --tls-ca: no such file: {tls_ca}", file=sys.stderr)
+        return 2
     board = Board()
     tty = sys.stdout.isatty()
-    with Streams(args.connect, config_file=args.zenoh_config, server=args.server) as session:
+    with Streams(args.connect, config_file=args.zenoh_config, server=args.server,
+                 tls_ca=tls_ca, user=user, password=password) as session:
         for stream in streams:
             session.subscribe(args.agent, stream, callback=board.on_sample)
         # "recede/<server>/**" matches the server's own token and its agents' tokens.

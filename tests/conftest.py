@@ -128,3 +128,10 @@ def wait_until(predicate: Callable[[], object], timeout: float, what: str,
             raise AssertionError(f"timed out after {timeout:g} s waiting for {what} "
                                  f"(last result: {value!r})")
         time.sleep(interval)
+
+
+def pytest_configure(config):
+    # MuJoCo's warnings into the log, as the server does, so test runs leave no MUJOCO_LOG.TXT.
+    from recede.server.engine.mujoco_log import route_mujoco_warnings
+
+    route_mujoco_warnings()

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from conftest import PointTask, make_task, point_xml
 
-from recede.server.engine.agent import _MAX_AVERAGING_STEPS, Agent
+from recede.server.engine.agent import Agent
 from recede.server.engine.errors import InvalidArgumentError, NotFoundError, OutOfRangeError
+from recede.server.engine.limits import MAX_AVERAGING_STEPS as _MAX_AVERAGING_STEPS
 from recede.server.engine.rollout import available_cpus
 from recede.server.engine.state import State
 

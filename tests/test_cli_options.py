@@ -223,7 +223,7 @@ def test_serve_reserve_cpus_option(given, expected, monkeypatch):
         return built["server"]
 
     def serve(host, port, workers, max_agents, zenoh_config=None, server_id=None,
-              reserve_cpus=None):
+              reserve_cpus=None, **other):  # other: options this test does not look at
         server = create_server(host, port, workers, max_agents, zenoh_config=zenoh_config,
                                server_id=server_id, reserve_cpus=reserve_cpus)
         try:

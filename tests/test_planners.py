@@ -44,7 +44,9 @@ def test_same_seed_same_plan(planner):
 
 @pytest.mark.parametrize("planner", NAMES)
 def test_actions_within_ctrlrange(planner):
-    agent = _agent(planner, sampling_exploration=5.0)  # noise far beyond the range
+    # Sampling's noise far beyond the range (the others have no such setting).
+    noisy = {"sampling_exploration": 5.0} if planner == "sampling" else {}
+    agent = _agent(planner, **noisy)
     lo, hi = agent.model.actuator_ctrlrange.T
     for _ in range(5):
         agent.planner_step()

@@ -40,8 +40,14 @@ ACTION_TOL = 1e-12
 DIFFERENCE_TOL = 1e-12
 
 # Small planning problems: a few iterations take milliseconds.
-SMALL = {"agent_horizon": 0.2, "sampling_trajectories": 8, "gradient_trajectories": 8,
-         "ilqg_num_rollouts": 4}
+_SMALL = {"agent_horizon": 0.2, "sampling_trajectories": 8, "gradient_trajectories": 8,
+          "ilqg_num_rollouts": 4}
+
+
+def small(planner: str) -> dict:
+    """Small settings for ``planner``: the agent's and its own (another's are refused)."""
+    prefix = PLANNERS[planner].prefix + "_"
+    return {k: v for k, v in _SMALL.items() if k.startswith(("agent_", prefix))}
 # A second joint layout with both kinds of quaternion: a free body carrying a ball joint.
 FREE_BALL_XML = """
 <mujoco>
@@ -275,7 +281,7 @@ def test_a_policy_without_a_message_says_so():
 def test_every_planners_policy_in_process_on_the_arm(planner):
     # The arm has a ball joint and an activation: the message carries both, the client's action
     # is the engine's GetAction bit for bit.
-    agent = Agent(make_task(ARM_XML, ArmTask), planner=planner, settings=SMALL, nthread=0)
+    agent = Agent(make_task(ARM_XML, ArmTask), planner=planner, settings=small(planner), nthread=0)
     try:
         agent.planner_step(3)
         policy = messages.policy_from_message(messages.policy_message(agent.planner.policy))
@@ -354,7 +360,7 @@ def _check_against_get_action(agent: RemoteAgent, policy: Policy, previous: Poli
 def test_the_clients_policy_is_the_servers_get_action(served, task, planner):
     server, streams = served
     with RemoteAgent(task, server_address=f"127.0.0.1:{server.port}", planner=planner,
-                     settings={**SMALL, **TASKS[task]}) as agent:
+                     settings={**small(planner), **TASKS[task]}) as agent:
         # Before any iteration: the initial plan, never published by an iteration.
         initial = agent.get_policy()
         assert (initial.iteration, initial.published) == (0, 0.0)
@@ -391,7 +397,7 @@ def test_the_clients_policy_is_the_servers_get_action(served, task, planner):
 def test_set_state_returns_get_actions_action_in_one_round_trip(served, planner):
     server, _ = served
     with RemoteAgent("quadrotor", server_address=f"127.0.0.1:{server.port}", planner=planner,
-                     settings=SMALL) as agent:
+                     settings=small(planner)) as agent:
         away = _away(agent, "quadrotor", np.random.default_rng(8))
         for iterations in (0, 2):  # the initial plan, then a planned one
             if iterations:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from collections.abc import Callable
@@ -585,6 +586,28 @@ def _runtime_error_in_the_engine(env, monkeypatch):
     return _rejected(env.stub.GetResiduals, pb.GetResidualsRequest(agent_id=env.healthy))
 
 
+def _planning_past_the_deadline(env, monkeypatch):
+    # The client's deadline passes mid-call; the server stops at its next iteration, so the
+    # table's follow-up PlannerStep on the same agent is not kept waiting.
+    with pytest.raises(grpc.RpcError) as e:
+        env.stub.PlannerStep(pb.PlannerStepRequest(agent_id=env.healthy, iterations=10_000),
+                             timeout=0.3)
+    return e.value
+
+
+def _agent_closed_mid_call(env, monkeypatch):
+    agent_id = env.stub.CreateAgent(pb.CreateAgentRequest(task_id="cartpole"),
+                                    timeout=TIMEOUT).agent_id
+    call = env.stub.PlannerStep.future(pb.PlannerStepRequest(agent_id=agent_id,
+                                                             iterations=10_000), timeout=TIMEOUT)
+    agent = env.agent(agent_id)
+    wait_until(lambda: agent.stats is not None, TIMEOUT, "a first iteration")
+    env.stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent_id), timeout=TIMEOUT)
+    with pytest.raises(grpc.RpcError) as e:
+        call.result(timeout=TIMEOUT)
+    return e.value
+
+
 # (row id, exception class _rpc catches, status, texts the details must contain, trigger)
 STATUS_CASES = [
     ("unknown_agent", "NotFoundError", grpc.StatusCode.NOT_FOUND,
@@ -615,6 +638,10 @@ STATUS_CASES = [
      ("status_unfinished", "residual()"), _planning_a_task_without_residual),
     ("residual_wrong_shape", "InvalidArgumentError", grpc.StatusCode.INVALID_ARGUMENT,
      ("task 'status_misshapen'", "term 'Control'", "(2, 3, 1)"), _residual_of_the_wrong_shape),
+    ("past_the_deadline", "CancelledError", grpc.StatusCode.DEADLINE_EXCEEDED,
+     ("eadline",), _planning_past_the_deadline),  # the server's words or the client's
+    ("closed_mid_call", "CancelledError", grpc.StatusCode.CANCELLED,
+     ("the agent was closed",), _agent_closed_mid_call),
     ("runtime_error", "Exception", grpc.StatusCode.INTERNAL,
      ("RuntimeError: status table: injected engine bug",), _runtime_error_in_the_engine),
 ]
@@ -953,7 +980,9 @@ def test_default_servicer_ids_limit_and_no_callback(host):
     hosted = host(AgentService(nthread=1))
     assert hosted.service.max_agents == DEFAULT_MAX_AGENTS
     ids = [_create(hosted.stub).agent_id for _ in range(DEFAULT_MAX_AGENTS)]
-    assert ids == [f"particle-{n}" for n in range(1, DEFAULT_MAX_AGENTS + 1)]
+    # Unguessable and distinct: a stale client's id never names somebody else's new agent.
+    assert all(re.fullmatch(r"particle-[0-9a-f]{16}", i) for i in ids), ids
+    assert len(set(ids)) == len(ids)
     # Without a callback nothing streams: every stream key is empty.
     assert {i: a.stream_key for i, a in _listed(hosted.stub).items()} == {i: "" for i in ids}
     code, details = _code(hosted.stub.CreateAgent, pb.CreateAgentRequest(task_id="particle"))
@@ -961,7 +990,7 @@ def test_default_servicer_ids_limit_and_no_callback(host):
     assert details == (f"the server holds {DEFAULT_MAX_AGENTS} agents, its maximum "
                        "(--max-agents); close one first")
     hosted.stub.CloseAgent(pb.CloseAgentRequest(agent_id=ids[0]), timeout=TIMEOUT)
-    assert _create(hosted.stub).agent_id == f"particle-{DEFAULT_MAX_AGENTS + 1}"  # never reused
+    assert _create(hosted.stub).agent_id not in ids  # never reused
 
 
 def test_nthread_reaches_every_agent(host):
@@ -1051,8 +1080,8 @@ def test_an_agent_closed_while_being_created_closes_cleanly(host):
     # The close inside succeeded; the creator learns its agent is gone, and what the callback
     # set up for it (streams, health) is withdrawn again after its setup finished.
     assert code == grpc.StatusCode.FAILED_PRECONDITION
-    assert details == "agent 'particle-1' was closed while it was being created"
-    agent_id = "particle-1"
+    agent_id = record.calls[0][0]
+    assert details == f"agent '{agent_id}' was closed while it was being created"
     assert record.calls == [(agent_id, record.calls[0][1]), (agent_id, None), (agent_id, None)]
     assert agent_id not in _listed(hosted.stub)
     assert hosted.service._stream_keys == {}
@@ -1068,7 +1097,7 @@ def test_a_failing_callback_after_a_close_reports_its_own_error(host):
     record.fail = True
     code, details = _code(hosted.stub.CreateAgent, pb.CreateAgentRequest(task_id="particle"))
     assert code == grpc.StatusCode.INTERNAL
-    assert details == "RuntimeError: on_change: injected failure for particle-1"
+    assert details == f"RuntimeError: on_change: injected failure for {record.calls[0][0]}"
     assert _listed(hosted.stub) == {}
 
 
@@ -1080,7 +1109,8 @@ def test_a_failing_callback_leaves_no_agent(host):
     hosted = host(AgentService(on_change=record))
     code, details = _code(hosted.stub.CreateAgent, pb.CreateAgentRequest(task_id="particle"))
     assert code == grpc.StatusCode.INTERNAL
-    assert details == "RuntimeError: on_change: injected failure for particle-1"
+    assert re.fullmatch(r"RuntimeError: on_change: injected failure for particle-[0-9a-f]{16}",
+                        details), details
     assert _listed(hosted.stub) == {} and hosted.service._agents == {}
 
 
@@ -1094,27 +1124,28 @@ def test_close_unknown_agent_names_it_and_the_available_ones(host):
     assert details == f"agent 'particle-9' not found; available: {', '.join(ids)}"
 
 
-def test_close_that_loses_a_race_is_not_found(host, monkeypatch):
-    # Another CloseAgent of the same agent wins between this one's lookup and its removal.
+def test_close_that_loses_a_race_is_not_found(host):
+    # A second CloseAgent of the same agent arrives while the first is withdrawing it: the
+    # removal is atomic, so the second finds nothing and tells nobody.
     from recede.server.rpc.service import AgentService
 
     record = Recorder()
     service = AgentService(on_change=record)
     hosted = host(service)
     loser, other = (_create(hosted.stub).agent_id for _ in range(2))
-    lookup = service.agent
+    seen = []
 
-    def lookup_then_lose(agent_id):
-        agent = lookup(agent_id)
-        with service._lock:
-            service._agents.pop(agent_id)
-        return agent
+    def close_again(agent_id, agent):
+        if agent is None and not seen:
+            seen.append(_code(hosted.stub.CloseAgent, pb.CloseAgentRequest(agent_id=agent_id)))
+        return record(agent_id, agent)
 
-    monkeypatch.setattr(service, "agent", lookup_then_lose)
-    code, details = _code(hosted.stub.CloseAgent, pb.CloseAgentRequest(agent_id=loser))
+    service._on_change = close_again
+    hosted.stub.CloseAgent(pb.CloseAgentRequest(agent_id=loser), timeout=TIMEOUT)
+    ((code, details),) = seen
     assert code == grpc.StatusCode.NOT_FOUND
     assert details == f"agent '{loser}' not found; available: {other}"
-    assert all(agent is not None for _, agent in record.calls)  # the loser told nobody
+    assert [agent_id for agent_id, agent in record.calls if agent is None] == [loser]
 
 
 def test_catalogue_details(stub):

@@ -433,22 +433,35 @@ def _dockerfile_command(instruction: str) -> list[str]:
 
 def test_image_entrypoint_and_healthcheck_outside_a_container(tmp_path):
     # The image runs ENTRYPOINT + CMD and checks HEALTHCHECK's command. Run both here with the
-    # installed recede, the ports moved to free loopback ones (tests never bind 0.0.0.0).
+    # installed recede, the ports moved to free loopback ones (tests never bind 0.0.0.0) and
+    # the secrets (/run/secrets/..., as docker/make-secrets.sh makes them) to test-time files.
+    from pki import make_pki
+
     entry, cmd = _dockerfile_command("ENTRYPOINT"), _dockerfile_command("CMD")
     health = _dockerfile_command("HEALTHCHECK")
     assert entry == ["recede"] and health[:2] == ["recede", "health"]
     grpc_port, zenoh_port = free_loopback_port(), free_loopback_port()
     config = _loopback_copy("standalone.json5", tmp_path, zenoh_port)
+    pki = make_pki(tmp_path / "secrets")
+    (tmp_path / "token").write_text("image-test-token\n")
+    secrets = {"/run/secrets/recede_server_cert": str(pki.server_cert),
+               "/run/secrets/recede_server_key": str(pki.server_key),
+               "/run/secrets/recede_token": str(tmp_path / "token"),
+               "/run/secrets/recede_ca": str(pki.ca)}
     args = [{"0.0.0.0": "127.0.0.1", "50051": str(grpc_port),
-             "/etc/recede/zenoh/standalone.json5": str(config)}.get(a, a) for a in cmd]
+             "/etc/recede/zenoh/standalone.json5": str(config), **secrets}.get(a, a)
+            for a in cmd]
     assert "/etc/recede/zenoh/standalone.json5" in cmd and "0.0.0.0" in cmd
+    assert {"--tls-cert", "--tls-key", "--token-file"} <= set(cmd)  # 0.0.0.0 needs them
     proc = subprocess.Popen([sys.executable, "-m", "recede.server.tools.cli", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().startswith(
             f"recede zenoh: peer, listening on tcp/127.0.0.1:{zenoh_port}")
+        assert proc.stdout.readline().startswith("recede security: TLS, bearer token")
         assert proc.stdout.readline().startswith(f"recede listening on 127.0.0.1:{grpc_port}")
-        check = [a.replace("127.0.0.1:50051", f"127.0.0.1:{grpc_port}") for a in health[2:]]
+        check = [secrets.get(a, a).replace("127.0.0.1:50051", f"127.0.0.1:{grpc_port}")
+                 for a in health[2:]]
         out = subprocess.run([sys.executable, "-m", "recede.server.tools.cli", "health", *check],
                              capture_output=True, text=True, timeout=60)
         assert out.returncode == 0, out.stderr

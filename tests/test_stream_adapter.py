@@ -342,3 +342,22 @@ def test_stream_server_in_process():
         for agent in agents:
             agent.close()
     assert second._closed and server.streams("a2") is None
+
+
+def test_a_failed_background_iteration_is_said_on_status(streamed, monkeypatch):
+    # Background planning that stops on an error says so to the agent's users, once.
+    session, agent, _ = streamed
+
+    def broken(state, config):
+        raise RuntimeError("residual exploded")
+
+    monkeypatch.setattr(agent.planner, "optimize", broken)
+    agent.start_planning()
+    (payload,) = _pub(session, "status").wait_for(1)
+    wait_until(lambda: not agent.planning, DEADLINE_S, "planning to stop")
+    status = spb.Status.FromString(payload)
+    assert status.level == spb.Status.ERROR and status.key == KEY
+    assert status.message == (f"{KEY}: background planning stopped: "
+                              "RuntimeError: residual exploded")
+    assert agent.planning_error == "RuntimeError: residual exploded"
+    assert len(_pub(session, "status").payloads) == 1

@@ -2,12 +2,19 @@
 //
 //   node cartpole.js [HOST:PORT]      (default 127.0.0.1:50051; start it with `recede serve`)
 //
+// For a server with a token and TLS (`recede serve --token-file FILE --tls-cert ...`):
+//   RECEDE_TOKEN=... RECEDE_TLS_CA=ca.pem node cartpole.js localhost:50051
+// RECEDE_TOKEN (or RECEDE_TOKEN_FILE) is sent as "authorization: Bearer <token>" on every call;
+// RECEDE_TLS_CA turns TLS on and trusts that CA (PEM); RECEDE_TLS_CLIENT_CERT and
+// RECEDE_TLS_CLIENT_KEY present a client certificate to a server with --tls-client-ca.
+//
 // Creates a cartpole agent, sets a state, runs planner iterations and prints the action as JSON:
 // once as GetAction returns it, once evaluated here from GetPolicy (the plan itself, so a plant
 // needs no round trip per physics step), and once from SetState with return_action (state to
 // action in one call).
 "use strict";
 
+const fs = require("fs");
 const path = require("path");
 const grpc = require("@grpc/grpc-js");
 const protoLoader = require("@grpc/proto-loader");
@@ -23,13 +30,25 @@ const definition = protoLoader.loadSync("recede/v1/agent.proto", {
   oneofs: true,
 });
 const recede = grpc.loadPackageDefinition(definition).recede.v1;
-const client = new recede.Agent(address, grpc.credentials.createInsecure());
+const env = process.env;
+const read = (file) => (file ? fs.readFileSync(file) : null);
+const token = (env.RECEDE_TOKEN || (env.RECEDE_TOKEN_FILE
+  ? fs.readFileSync(env.RECEDE_TOKEN_FILE, "utf8") : "")).trim();
+const credentials = env.RECEDE_TLS_CA || env.RECEDE_TLS_CLIENT_CERT
+  ? grpc.credentials.createSsl(read(env.RECEDE_TLS_CA), read(env.RECEDE_TLS_CLIENT_KEY),
+    read(env.RECEDE_TLS_CLIENT_CERT))
+  : grpc.credentials.createInsecure();
+const client = new recede.Agent(address, credentials);
+// The token goes as call metadata rather than call credentials: grpc-js sends those over TLS
+// only, and a token over plaintext loopback is fine (the server refuses it beyond loopback).
+const metadata = new grpc.Metadata();
+if (token) metadata.set("authorization", `Bearer ${token}`);
 
 // Each call gets a deadline, as every gRPC client should.
 function call(method, request) {
   return new Promise((resolve, reject) => {
     const deadline = new Date(Date.now() + 30000);
-    client[method](request, { deadline }, (error, response) =>
+    client[method](request, metadata, { deadline }, (error, response) =>
       error ? reject(error) : resolve(response));
   });
 }

@@ -42,7 +42,13 @@ from recede.server.engine.background import (
     shared_scheduler,
 )
 from recede.server.engine.cost import term_values
-from recede.server.engine.errors import InvalidArgumentError
+from recede.server.engine.errors import CancelledError, InvalidArgumentError, OutOfRangeError
+from recede.server.engine.limits import (
+    MAX_AVERAGING_STEPS,
+    MAX_ITERATIONS_PER_CALL,
+    MAX_STEPS_PER_CALL,
+    MAX_TIME,
+)
 from recede.server.engine.listeners import AgentListener, Listeners
 from recede.server.engine.parameters import CostConfig
 from recede.server.engine.planners import IterationStats, Planner, Trajectory
@@ -56,8 +62,24 @@ from recede.server.engine.task import Rollout, Task
 __all__ = ["Agent", "AgentListener"]
 
 HOME_KEYFRAME = "home"
-# Upper bound on physics steps one averaged GetAction may simulate.
-_MAX_AVERAGING_STEPS = 100_000
+# Simulated steps between two checks of an averaged GetAction's cancellation (about 30 ms).
+_CANCEL_CHECK_STEPS = 1000
+
+
+def _count(name: str, value: object, most: int) -> int:
+    """``value`` as a whole number in ``[1, most]``.
+
+    Raises:
+        InvalidArgumentError: not a whole number >= 1.
+        OutOfRangeError: above ``most``.
+    """
+    whole = isinstance(value, numbers.Real) and not isinstance(value, bool) and (
+        math.isfinite(value) and int(value) == value)
+    if not whole or value < 1:
+        raise InvalidArgumentError(f"{name}: expected an integer >= 1, got {value}")
+    if value > most:
+        raise OutOfRangeError(f"{name}: at most {most} in one call, got {int(value)}")
+    return int(value)
 
 
 class Agent:
@@ -109,6 +131,8 @@ class Agent:
         self._plan_lock = threading.Lock()  # planner iterations
         self._stats: IterationStats | None = None
         self._background: BackgroundPlanner | None = None
+        self._planning_error: str = ""  # why background planning last stopped, if it failed
+        self._closed = False
         self._listeners = Listeners()
         self._sequence = 0  # state changes so far
         self.planner: Planner | None = None
@@ -191,7 +215,7 @@ class Agent:
         """Whether background planning is running (False once an iteration failed)."""
         return self._background is not None and self._background.alive
 
-    def start_planning(self) -> None:
+    def start_planning(self) -> str:
         """Plans continuously in the background from the latest state (idempotent).
 
         The iterations run on the agent's :class:`PlanningScheduler`, in turn with those of
@@ -203,11 +227,28 @@ class Agent:
         per second. With plants that evaluate the streamed policy (one call per control step),
         keeping none still ran fewer iterations per second on most tasks live, the plant
         sharing the machine (see ``BACKGROUND_RESERVED_CPUS``).
+
+        The rule on failure: an iteration that raises stops background planning (it is logged
+        once and listeners hear ``on_planning_failed``); :attr:`planning_error` says why until
+        planning starts again. Nothing restarts by itself, since a residual that raised once
+        would most likely raise at once again.
+
+        Returns:
+            The error that stopped the previous background run ("" if none did); starting
+            clears it.
         """
+        previous = self._planning_error
         if self._background is not None and not self._background.alive:
             self.stop_planning()  # an iteration failed: start over
         if self._background is None:
+            self._planning_error = ""
             self._background = self._scheduler.submit(self._background_iteration)
+        return previous
+
+    @property
+    def planning_error(self) -> str:
+        """Why background planning stopped, if an iteration failed ("" otherwise)."""
+        return self._planning_error
 
     def _background_iteration(self, reserve: int) -> None:
         """One background iteration whose rollouts leave ``reserve`` CPUs to others."""
@@ -215,7 +256,16 @@ class Agent:
             with self._plan_lock:
                 self.planner.problem.engine.reserve_cpus(reserve)
                 self._reserved = reserve
-        self.planner_step()
+        try:
+            self.planner_step()
+        except CancelledError:
+            if not self._closed:
+                raise
+        except BaseException as e:
+            self._planning_error = f"{type(e).__name__}: {e}"
+            if self._listeners:
+                self._listeners.notify(self, "on_planning_failed", self._planning_error)
+            raise
 
     def stop_planning(self) -> None:
         """Stops background planning and waits for the running iteration (idempotent)."""
@@ -252,9 +302,23 @@ class Agent:
             self._state_changed(State.from_data(self._data))
 
     def close(self) -> None:
-        """Stops background planning and releases the planner's threads."""
+        """Stops background planning and releases the planner's threads.
+
+        Long calls in flight (``planner_step``, ``step``) end at their next iteration or step
+        with :class:`CancelledError`; this waits for a running iteration, no longer.
+        """
+        self._closed = True
         self.stop_planning()
-        self.planner.close()
+        with self._plan_lock:
+            self.planner.close()
+
+    def _check_open(self, done: int, cancel) -> None:
+        """Raises CancelledError when the agent closes or ``cancel`` gives a reason."""
+        if self._closed:
+            raise CancelledError("closed", "the agent was closed", done)
+        reason = cancel() if cancel is not None else None
+        if reason is not None:
+            raise CancelledError(reason, f"stopped after {done}: {reason}", done)
 
     def __enter__(self) -> Agent:
         return self
@@ -366,21 +430,25 @@ class Agent:
 
     # -- planning and actions -------------------------------------------------------------------
 
-    def planner_step(self, iterations: int = 1) -> IterationStats:
+    def planner_step(self, iterations: int = 1, cancel=None) -> IterationStats:
         """Runs planner iterations from the latest state and cost snapshot.
 
         Args:
-            iterations: how many (>= 1).
+            iterations: how many (1 to ``limits.MAX_ITERATIONS_PER_CALL``).
+            cancel: called before each iteration after the first; a string it returns (the
+                reason, e.g. ``"deadline"``) stops the call with :class:`CancelledError`.
 
         Returns:
             The last iteration's statistics.
+
+        Raises:
+            CancelledError: ``cancel`` said so, or the agent closed; iterations done so far
+                stay published.
         """
-        whole = isinstance(iterations, numbers.Real) and not isinstance(iterations, bool) and (
-            math.isfinite(iterations) and int(iterations) == iterations)
-        if not whole or iterations < 1:
-            raise InvalidArgumentError(f"iterations: expected an integer >= 1, got {iterations}")
+        count = _count("iterations", iterations, MAX_ITERATIONS_PER_CALL)
         with self._plan_lock:
-            for _ in range(int(iterations)):
+            for done in range(count):
+                self._check_open(done, cancel if done else None)
                 stats = self.planner.optimize(self._state, self._config)
                 self._stats = stats
                 if self._listeners:
@@ -398,6 +466,7 @@ class Agent:
         averaging_duration: float = 0.0,
         nominal_action: bool = False,
         use_previous_policy: bool = False,
+        cancel=None,
     ) -> np.ndarray:
         """The policy's action; never waits for a running planner iteration.
 
@@ -408,6 +477,8 @@ class Agent:
                 policies (the state is not changed).
             nominal_action: ignore state feedback (the open-loop plan).
             use_previous_policy: use the policy from before the last iteration.
+            cancel: asked during a long averaging simulation whether to stop (see
+                :meth:`planner_step`).
 
         Returns:
             ``(nu,)`` the action, within the control range.
@@ -417,6 +488,8 @@ class Agent:
         duration = float(averaging_duration)
         if not math.isfinite(t):
             raise InvalidArgumentError(f"time: must be finite, got {t}")
+        if abs(t) > MAX_TIME:
+            raise OutOfRangeError(f"time: must lie within +-{MAX_TIME:g} s, got {t:g}")
         if not (math.isfinite(duration) and duration >= 0.0):
             raise InvalidArgumentError(
                 f"averaging_duration: must be finite and >= 0, got {duration}"
@@ -425,17 +498,18 @@ class Agent:
         if duration == 0.0:
             return policy.action(t, None if nominal_action else state)
         dt = self.model.opt.timestep
-        steps = max(1, math.ceil(duration / dt - 1e-9))
-        if steps > _MAX_AVERAGING_STEPS:
-            raise InvalidArgumentError(
-                f"averaging_duration: at most {_MAX_AVERAGING_STEPS * dt:g} s "
-                f"({_MAX_AVERAGING_STEPS} plant steps), got {duration}"
+        if duration / dt - 1e-9 > MAX_AVERAGING_STEPS:  # before ceil, which overflows on inf
+            raise OutOfRangeError(
+                f"averaging_duration: at most {MAX_AVERAGING_STEPS * dt:g} s "
+                f"({MAX_AVERAGING_STEPS} plant steps), got {duration}"
             )
+        steps = max(1, math.ceil(duration / dt - 1e-9))
         if nominal_action or not policy.uses_state:
             return policy.actions(t + np.arange(steps) * dt).mean(axis=0)
-        return self._averaged_feedback_action(policy, state, t, steps)
+        return self._averaged_feedback_action(policy, state, t, steps, cancel)
 
-    def _averaged_feedback_action(self, policy, state: State, t: float, steps: int) -> np.ndarray:
+    def _averaged_feedback_action(self, policy, state: State, t: float, steps: int,
+                                  cancel=None) -> np.ndarray:
         # Closed-loop simulation of a feedback policy on scratch data (an API call, not a
         # planner's inner loop). Transitions are not run, as in MJPC.
         with self._lock:
@@ -444,23 +518,36 @@ class Agent:
             state.to_data(d)
             d.time = t
             total = np.zeros(self.model.nu)
-            for _ in range(steps):
+            for k in range(steps):
+                if k and k % _CANCEL_CHECK_STEPS == 0:
+                    self._check_open(k, cancel)
                 a = policy.action(d.time, State.from_data(d))
                 total += a
                 d.ctrl[:] = a
                 mujoco.mj_step(self.model, d)
             return total / steps
 
-    def step(self, use_previous_policy: bool = False) -> State:
-        """Advances the plant one physics step: transition, action from the policy, ``mj_step``.
+    def step(self, use_previous_policy: bool = False, steps: int = 1, cancel=None) -> State:
+        """Advances the plant by physics steps: transition, action from the policy, ``mj_step``.
 
         Args:
             use_previous_policy: act with the policy from before the last iteration (to simulate
                 planning delay).
+            steps: how many (1 to ``limits.MAX_STEPS_PER_CALL``).
+            cancel: called between steps; a reason it returns stops the call (see
+                :meth:`planner_step`), the steps done so far kept.
 
         Returns:
             The new state.
         """
+        count = _count("steps", steps, MAX_STEPS_PER_CALL)
+        for done in range(count):
+            if done:
+                self._check_open(done, cancel)
+            state = self._step_once(use_previous_policy)
+        return state
+
+    def _step_once(self, use_previous_policy: bool) -> State:
         with self._lock:
             m, d = self.model, self._data
             mujoco.mj_forward(m, d)

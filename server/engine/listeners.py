@@ -28,6 +28,12 @@ class AgentListener(Protocol):
     def on_iteration(self, agent: Agent, stats: IterationStats) -> None:
         """After a planner iteration published its policy (candidate traces are still valid)."""
 
+    def on_planning_failed(self, agent: Agent, error: str) -> None:
+        """After a background iteration raised ``error`` (type and message): planning stops.
+
+        Optional: a listener without this method is not told.
+        """
+
 
 class Listeners:
     """An agent's listeners.
@@ -59,7 +65,10 @@ class Listeners:
     def notify(self, agent: Agent, method: str, *args: object) -> None:
         """Calls ``method`` on every listener; a listener's exception is logged, not raised."""
         for listener in self.all:
+            call = getattr(listener, method, None)
+            if call is None:  # an optional method the listener does not have
+                continue
             try:
-                getattr(listener, method)(agent, *args)
+                call(agent, *args)
             except Exception:  # a listener's bug must not break planning or requests
                 log.exception("agent listener %s.%s failed", type(listener).__name__, method)

@@ -15,6 +15,7 @@ from types import MappingProxyType
 import numpy as np
 
 from recede.server.engine.errors import InvalidArgumentError, NotFoundError, OutOfRangeError
+from recede.server.engine.limits import MAX_WEIGHT
 from recede.server.engine.spec import NumericParameter, SelectionParameter, TaskSpec
 
 
@@ -88,6 +89,9 @@ class CostConfig:
                 raise InvalidArgumentError(
                     f"weight of cost term '{name}' must be finite and >= 0, got {value}"
                 )
+            if value > MAX_WEIGHT:
+                raise OutOfRangeError(
+                    f"weight of cost term '{name}' must be <= {MAX_WEIGHT:g}, got {value:g}")
             weights[index] = value
         weights.flags.writeable = False
         return CostConfig(weights, self.risk, self.params)

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from recede.server.engine.errors import InvalidArgumentError
+from recede.server.engine.errors import InvalidArgumentError, OutOfRangeError
+from recede.server.engine.limits import MAX_ROLLOUT_STEPS
 from recede.server.engine.parameters import CostConfig
 from recede.server.engine.planners import (
     Planner,
@@ -24,7 +25,12 @@ from recede.server.engine.planners import (
     settings_by_prefix,
 )
 from recede.server.engine.rollout import RolloutEngine
-from recede.server.engine.settings import AgentSettings, SettingsError, parse_settings
+from recede.server.engine.settings import (
+    AgentSettings,
+    SettingsError,
+    SettingsRangeError,
+    parse_settings,
+)
 from recede.server.engine.task import Task
 
 
@@ -88,8 +94,24 @@ def build_planning(
         agent_settings = parse_settings(AgentSettings, "agent", overrides, base=spec.agent)
         cls = planner_class(planner if planner is not None else agent_settings.planner)
         planner_config = planner_settings(cls, spec.planner_numerics, overrides)
+    except SettingsRangeError as e:
+        raise OutOfRangeError(str(e)) from None
     except SettingsError as e:
         raise InvalidArgumentError(str(e)) from None
+    # Another planner's setting would be silently ignored: say so instead.
+    for name in overrides:
+        other = next((p for p in settings_by_prefix() if name.startswith(p + "_")), None)
+        if other is not None and other != cls.prefix:
+            raise InvalidArgumentError(
+                f"setting '{name}' belongs to the '{other}_*' settings, but the planner is "
+                f"'{cls.name}' (settings '{cls.prefix}_*')")
+    candidates = cls.candidates(planner_config)
+    work = candidates * agent_settings.horizon_steps
+    if work > MAX_ROLLOUT_STEPS:
+        raise OutOfRangeError(
+            f"settings: {candidates} candidates x {agent_settings.horizon_steps} knots = {work} "
+            f"rollout steps per iteration; at most {MAX_ROLLOUT_STEPS} (fewer candidates, a "
+            "shorter horizon or a longer agent_timestep)")
     defaults = CostConfig.defaults(spec)
     if "task_risk" in overrides:
         risk = overrides["task_risk"]

@@ -21,6 +21,10 @@ class SettingsError(ValueError):
     """A setting is unknown, malformed or out of range."""
 
 
+class SettingsRangeError(SettingsError):
+    """A setting's value lies outside its declared bounds."""
+
+
 def setting(
     default: Any,
     *,
@@ -70,9 +74,9 @@ def _convert(name: str, values: Sequence[float], meta: Mapping[str, Any]) -> Any
         lower, upper = meta["lower"], meta["upper"]
         if lower is not None and (v < lower or (meta["lower_open"] and v == lower)):
             bound = f"> {lower}" if meta["lower_open"] else f">= {lower}"
-            raise SettingsError(f"setting '{name}' must be {bound}, got {v}")
+            raise SettingsRangeError(f"setting '{name}' must be {bound}, got {v}")
         if upper is not None and v > upper:
-            raise SettingsError(f"setting '{name}' must be <= {upper}, got {v}")
+            raise SettingsRangeError(f"setting '{name}' must be <= {upper}, got {v}")
         choices = meta["choices"]
         if choices is not None and int(v) not in choices:
             options = ", ".join(f"{k} ({label})" for k, label in choices.items())
@@ -139,9 +143,11 @@ class AgentSettings:
     """The ``agent_*`` settings: what is planned, over which horizon, with which model."""
 
     planner: int = setting(0, kind=int, lower=0, doc="planner index (0 sampling, as MJPC's list)")
-    horizon: float = setting(0.5, lower=0.0, lower_open=True, doc="planning horizon (s)")
+    # The upper bounds keep a request's work finite (see limits.py); knots are at most 512.
+    horizon: float = setting(0.5, lower=0.0, lower_open=True, upper=1000.0,
+                             doc="planning horizon (s)")
     timestep: float = setting(
-        0.01, lower=0.0, lower_open=True, doc="timestep of the planning model (s)"
+        0.01, lower=0.0, lower_open=True, upper=1.0, doc="timestep of the planning model (s)"
     )
     integrator: int = setting(
         -1, kind=int, choices={-1: "the model's", **INTEGRATORS},

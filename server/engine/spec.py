@@ -172,6 +172,14 @@ def _parse_terms(spec: mujoco.MjSpec) -> tuple[tuple[CostTerm, ...], range]:
                 f"cost term '{sensor.name}': user=\"norm weight lo hi [params...]\" needs at least "
                 f"4 values, got {len(user)}"
             )
+        # Before anything compares or converts them: int(nan) raises, and nan fails every test.
+        bad = next((k for k, v in enumerate(user) if not math.isfinite(v)), None)
+        if bad is not None:
+            role = ("norm", "weight", "lo", "hi")[bad] if bad < 4 else f"parameter {bad - 4}"
+            raise TaskSpecError(
+                f"cost term '{sensor.name}': user=\"norm weight lo hi [params...]\" values must "
+                f"be finite; value {bad} ({role}) is {user[bad]:g}"
+            )
         if user[0] != int(user[0]) or int(user[0]) not in NormType._value2member_map_:
             valid = ", ".join(f"{n.value} ({n.name.lower()})" for n in NormType)
             raise TaskSpecError(
@@ -237,6 +245,9 @@ def _parse_parameters(
         elif full.startswith("residual_"):
             name = full[len("residual_"):]
             if len(data) == 1:
+                if not math.isfinite(data[0]):
+                    raise TaskSpecError(
+                        f"task parameter '{full}': value must be finite, got {data[0]:g}")
                 params.append(NumericParameter(name, float(data[0])))
             elif len(data) == 3:
                 value, lo, hi = (float(v) for v in data)

@@ -14,7 +14,8 @@ import mujoco
 import numpy as np
 
 from recede.protocol.state import State
-from recede.server.engine.errors import InvalidArgumentError, NotFoundError
+from recede.server.engine.errors import InvalidArgumentError, NotFoundError, OutOfRangeError
+from recede.server.engine.limits import MAX_TIME
 
 __all__ = [
     "FULLPHYSICS", "State", "check_mocap_poses", "check_state_fields", "checked_array",
@@ -107,6 +108,8 @@ def check_state_fields(
         time = float(time)
         if not math.isfinite(time):
             raise InvalidArgumentError(f"time: must be finite, got {time}")
+        if abs(time) > MAX_TIME:
+            raise OutOfRangeError(f"time: must lie within +-{MAX_TIME:g} s, got {time:g}")
         checked["time"] = time
     return checked
 

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import itertools
 import logging
+import secrets
 import threading
 import time
-import xml.etree.ElementTree as ElementTree
 from collections.abc import Callable
 
 import grpc
@@ -25,24 +24,22 @@ from recede.server.engine.agent import Agent
 from recede.server.engine.background import BACKGROUND_RESERVED_CPUS
 from recede.server.engine.checks import check_residual
 from recede.server.engine.errors import (
+    CancelledError,
     FailedPreconditionError,
     InvalidArgumentError,
     NotFoundError,
     OutOfRangeError,
 )
+from recede.server.engine.limits import MAX_ITERATIONS_PER_CALL, MAX_PLANNING_SECONDS
 from recede.server.engine.planners import PLANNERS, planner_class
 from recede.server.engine.registry import task_definition, task_definitions
 from recede.server.engine.settings import SettingsError, documented
 from recede.server.engine.spec import TaskSpecError
-from recede.server.rpc import convert
+from recede.server.rpc import client_models, convert
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
 log = logging.getLogger("recede.server")
-
-# MJCF attributes that name files: a client's model must not reach the server's disk.
-_FILE_ATTRIBUTES = ("file", "meshdir", "texturedir", "assetdir")
-
 
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version
@@ -109,6 +106,17 @@ class PolicyClock:
         return found if found is not None else (0, 0.0)
 
 
+# Longest status message the server sends: gRPC carries it in metadata (8 KiB by default), and
+# a longer one would reach the client as RESOURCE_EXHAUSTED instead of the real status.
+_MAX_DETAILS = 4000
+
+
+def _details(error: BaseException | str) -> str:
+    text = str(error)
+    return text if len(text) <= _MAX_DETAILS else (
+        f"{text[:_MAX_DETAILS]}... ({len(text) - _MAX_DETAILS} more characters)")
+
+
 def _call(method: Callable, self, request, context):
     """Runs one RPC handler, mapping engine errors to gRPC status codes.
 
@@ -119,20 +127,42 @@ def _call(method: Callable, self, request, context):
     try:
         return method(self, request, context)
     except NotFoundError as e:
-        context.abort(grpc.StatusCode.NOT_FOUND, str(e))
+        context.abort(grpc.StatusCode.NOT_FOUND, _details(e))
+    except CancelledError as e:
+        code = (grpc.StatusCode.DEADLINE_EXCEEDED if e.reason == "deadline"
+                else grpc.StatusCode.CANCELLED)
+        context.abort(code, _details(e))
     except OutOfRangeError as e:
-        context.abort(grpc.StatusCode.OUT_OF_RANGE, str(e))
+        context.abort(grpc.StatusCode.OUT_OF_RANGE, _details(e))
     except (InvalidArgumentError, TaskSpecError, SettingsError) as e:
-        context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        context.abort(grpc.StatusCode.INVALID_ARGUMENT, _details(e))
     except FailedPreconditionError as e:
-        context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+        context.abort(grpc.StatusCode.FAILED_PRECONDITION, _details(e))
     except ResourceExhaustedError as e:
-        context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e))
+        context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, _details(e))
     except NotImplementedError as e:
-        context.abort(grpc.StatusCode.UNIMPLEMENTED, str(e))
+        context.abort(grpc.StatusCode.UNIMPLEMENTED, _details(e))
     except Exception as e:  # a bug: report it, keep serving
         log.exception("%s failed", method.__name__)
-        context.abort(grpc.StatusCode.INTERNAL, f"{type(e).__name__}: {e}")
+        context.abort(grpc.StatusCode.INTERNAL, _details(f"{type(e).__name__}: {e}"))
+
+
+def _cancellation(context) -> Callable[[], str | None]:
+    """Asks, between iterations and steps, whether the request should stop, and why.
+
+    A request stops when its client has gone (``"cancelled"``) or its gRPC deadline has passed
+    (``"deadline"``); the agent closing is checked by the agent itself.
+    """
+
+    def reason() -> str | None:
+        if not context.is_active():
+            return "cancelled"
+        remaining = context.time_remaining()
+        if remaining is not None and remaining <= 0.0:
+            return "deadline"
+        return None
+
+    return reason
 
 
 def _rpc(method: Callable) -> Callable:
@@ -145,24 +175,8 @@ def _rpc(method: Callable) -> Callable:
     return wrapper
 
 
-def check_model_xml(xml: str) -> None:
-    """Rejects client MJCF that would read files on the server (includes, meshes, textures).
-
-    Raises:
-        InvalidArgumentError: naming the element and attribute.
-    """
-    try:
-        root = ElementTree.fromstring(xml)
-    except ElementTree.ParseError as e:
-        raise InvalidArgumentError(f"model.xml: malformed XML: {e}") from None
-    for element in root.iter():
-        for attribute in _FILE_ATTRIBUTES:
-            if attribute in element.attrib:
-                raise InvalidArgumentError(
-                    f"model.xml: <{element.tag} {attribute}=\"{element.attrib[attribute]}\"> would "
-                    "read the server's files; send a self-contained model (inline includes, or "
-                    "send mjb)"
-                )
+# Client models (files, sizes, compiled-model sanity) are checked in their own module.
+check_model_xml = client_models.check_model_xml
 
 
 class AgentService(agent_pb2_grpc.AgentServicer):
@@ -175,20 +189,25 @@ class AgentService(agent_pb2_grpc.AgentServicer):
             ``(agent_id, None)`` before it is closed; returns the agent's stream key (the Zenoh
             key prefix of its streams, "" when nothing streams it).
         server_info: what GetServerInfo answers.
+        max_model_bytes: memory one client model (CreateAgent's ``model``) may make the server
+            hold, estimated before it compiles (RESOURCE_EXHAUSTED beyond; see
+            :mod:`~recede.server.rpc.client_models`).
     """
 
     def __init__(self, max_agents: int = 16, nthread: int | None = None,
                  reserve_cpus: int = BACKGROUND_RESERVED_CPUS,
                  on_change: Callable[[str, Agent | None], str] | None = None,
-                 server_info: pb.GetServerInfoResponse | None = None):
+                 server_info: pb.GetServerInfoResponse | None = None,
+                 max_model_bytes: int = client_models.DEFAULT_MAX_MODEL_MIB * client_models.MIB):
         self.max_agents = max_agents
+        self._model_budget = client_models.ModelBudget.for_server(max_model_bytes, nthread)
         self._nthread = nthread
         self._reserve_cpus = reserve_cpus
         self._agents: dict[str, Agent] = {}
         self._stream_keys: dict[str, str] = {}
         self._clocks: dict[str, PolicyClock] = {}
         self._lock = threading.Lock()
-        self._ids = itertools.count(1)
+        self._creating = 0  # creations past the max-agents check, not yet inserted
         self._on_change = on_change or (lambda agent_id, agent: "")
         self._server_info = server_info or pb.GetServerInfoResponse(version=_version())
 
@@ -222,26 +241,34 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         if which is None:
             task = definition.load()
         else:
-            if which == "xml":
-                check_model_xml(request.model.xml)
-            try:
-                task = definition.load(**{which: getattr(request.model, which)})
-            except NotFoundError as e:  # the client's model lacks what the residual needs
-                raise InvalidArgumentError(f"model.{which}: {e}") from None
+            try:  # from memory, checked for files, sizes and sanity before it costs anything
+                task = client_models.load_client_model(
+                    definition, which, getattr(request.model, which), self._model_budget)
+            except client_models.ModelBudgetError as e:
+                raise ResourceExhaustedError(str(e)) from None
         with contextlib.suppress(NotImplementedError):  # no residual yet: UNIMPLEMENTED on use
             check_residual(task)  # a residual of the wrong shape: INVALID_ARGUMENT, naming the term
         with self._lock:
-            if len(self._agents) >= self.max_agents:
+            # The slot is taken here, under the lock, so concurrent creations cannot overshoot.
+            held = len(self._agents) + self._creating
+            if held >= self.max_agents:
                 raise ResourceExhaustedError(
-                    f"the server holds {len(self._agents)} agents, its maximum (--max-agents); "
+                    f"the server holds {held} agents, its maximum (--max-agents); "
                     "close one first")
-        agent = Agent(task, planner=request.planner or None,
-                      settings=convert.settings_dict(request.settings), seed=request.seed,
-                      nthread=self._nthread, reserve_cpus=self._reserve_cpus)
+            self._creating += 1
+        try:
+            agent = Agent(task, planner=request.planner or None,
+                          settings=convert.settings_dict(request.settings), seed=request.seed,
+                          nthread=self._nthread, reserve_cpus=self._reserve_cpus)
+        except BaseException:
+            with self._lock:
+                self._creating -= 1
+            raise
         clock = PolicyClock()
         agent.add_listener(clock)  # before the streams': it notes a policy before they see it
         with self._lock:
-            agent_id = f"{task.name}-{next(self._ids)}"
+            self._creating -= 1
+            agent_id = self._new_id(task.name)
             self._agents[agent_id] = agent
             self._clocks[agent_id] = clock
         try:
@@ -262,18 +289,33 @@ class AgentService(agent_pb2_grpc.AgentServicer):
             self._on_change(agent_id, None)
             raise FailedPreconditionError(
                 f"agent '{agent_id}' was closed while it was being created")
+        if not context.is_active():
+            # Its client is gone (deadline or cancel): nobody would ever hold this agent.
+            self._close(agent_id)
+            raise CancelledError("cancelled", "the client went away while its agent was created")
         return convert.describe_agent(agent_id, agent, key)
+
+    def _new_id(self, task_name: str) -> str:
+        """A fresh agent id: unguessable, so a stale client's id never names another's agent."""
+        while True:
+            agent_id = f"{task_name}-{secrets.token_hex(8)}"
+            if agent_id not in self._agents:
+                return agent_id
+
+    def _close(self, agent_id: str) -> None:
+        """Removes an agent, withdraws it from the streams and closes it."""
+        with self._lock:
+            agent = self._agents.pop(agent_id, None)
+            if agent is None:
+                raise NotFoundError("agent", agent_id, self._agents)
+            self._stream_keys.pop(agent_id, None)
+            self._clocks.pop(agent_id, None)
+        self._on_change(agent_id, None)
+        agent.close()
 
     @_rpc
     def CloseAgent(self, request, context):
-        agent = self.agent(request.agent_id)
-        with self._lock:
-            if self._agents.pop(request.agent_id, None) is None:
-                raise NotFoundError("agent", request.agent_id, self._agents)
-            self._stream_keys.pop(request.agent_id, None)
-            self._clocks.pop(request.agent_id, None)
-        self._on_change(request.agent_id, None)
-        agent.close()
+        self._close(request.agent_id)
         return pb.CloseAgentResponse()
 
     @_rpc
@@ -332,6 +374,7 @@ class AgentService(agent_pb2_grpc.AgentServicer):
             averaging_duration=request.averaging_duration,
             nominal_action=request.nominal_action,
             use_previous_policy=request.use_previous_policy,
+            cancel=_cancellation(context),
         )
         return pb.GetActionResponse(action=action.tolist())
 
@@ -351,23 +394,34 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         if agent.planning:
             raise FailedPreconditionError(
                 f"agent '{request.agent_id}' is planning in the background; StopPlanning first")
-        if request.deadline_seconds < 0 or not np.isfinite(request.deadline_seconds):
-            raise InvalidArgumentError(
-                f"deadline_seconds: must be finite and >= 0, got {request.deadline_seconds}")
-        if request.deadline_seconds > 0:
-            end = time.perf_counter() + request.deadline_seconds
-            agent.planner_step()
-            while time.perf_counter() < end and context.is_active():
-                agent.planner_step()
+        seconds = request.deadline_seconds
+        if seconds < 0 or not np.isfinite(seconds):
+            raise InvalidArgumentError(f"deadline_seconds: must be finite and >= 0, got {seconds}")
+        if seconds > MAX_PLANNING_SECONDS:
+            raise OutOfRangeError(
+                f"deadline_seconds: at most {MAX_PLANNING_SECONDS:g} s, got {seconds:g}")
+        cancel = _cancellation(context)
+        if seconds > 0:
+            # Iterations until the planning deadline: its end is a normal answer, not an error.
+            end = time.perf_counter() + seconds
+
+            def stop() -> str | None:
+                return "planned" if time.perf_counter() >= end else cancel()
+
+            try:
+                agent.planner_step(MAX_ITERATIONS_PER_CALL, cancel=stop)
+            except CancelledError as e:
+                if e.reason != "planned":
+                    raise
         else:
-            agent.planner_step(max(1, request.iterations))
+            agent.planner_step(max(1, request.iterations), cancel=cancel)
         return pb.PlannerStepResponse(stats=messages.stats_message(agent.stats))
 
     @_rpc
     def Step(self, request, context):
         agent = self.agent(request.agent_id)
-        for _ in range(max(1, request.steps)):
-            state = agent.step(use_previous_policy=request.use_previous_policy)
+        state = agent.step(use_previous_policy=request.use_previous_policy,
+                           steps=max(1, request.steps), cancel=_cancellation(context))
         return pb.StepResponse(state=messages.state_message(state))
 
     @_rpc
@@ -459,8 +513,8 @@ class AgentService(agent_pb2_grpc.AgentServicer):
 
     @_rpc
     def StartPlanning(self, request, context):
-        self.agent(request.agent_id).start_planning()
-        return pb.StartPlanningResponse()
+        previous = self.agent(request.agent_id).start_planning()
+        return pb.StartPlanningResponse(previous_error=previous)
 
     @_rpc
     def StopPlanning(self, request, context):
@@ -470,5 +524,5 @@ class AgentService(agent_pb2_grpc.AgentServicer):
     @_rpc
     def GetPlannerStats(self, request, context):
         agent = self.agent(request.agent_id)
-        return pb.GetPlannerStatsResponse(
-            stats=messages.stats_message(agent.stats, agent.iterations_per_second))
+        return pb.GetPlannerStatsResponse(stats=messages.stats_message(
+            agent.stats, agent.iterations_per_second, agent.planning_error))

@@ -114,6 +114,12 @@ class AgentStreams:
         if self._watched("action"):
             self._put_action(state, sequence)
 
+    def on_planning_failed(self, agent: Agent, error: str) -> None:
+        """Says on the ``status`` stream that background planning stopped, and why."""
+        text = f"{self.key}: background planning stopped: {error}"
+        self._pub["status"].put(spb.Status(level=spb.Status.ERROR, message=text,
+                                           key=self.key).SerializeToString())
+
     def on_iteration(self, agent: Agent, stats: IterationStats) -> None:
         """Hands a snapshot of the iteration's watched streams to the publishing thread."""
         # On the planning thread: only take a snapshot (the candidates' buffers are reused by

@@ -14,6 +14,7 @@ from typing import NoReturn
 from recede.server.engine.background import BACKGROUND_RESERVED_CPUS
 from recede.server.engine.errors import RecedeError
 from recede.server.engine.spec import TaskSpecError
+from recede.server.rpc.client_models import DEFAULT_MAX_MODEL_MIB, MIB
 
 # Exit codes, the same for every command (also in `recede --help`, and the README).
 EXIT_FAILED = 1       # a task failed: its success criterion, a conformance check, not SERVING
@@ -104,7 +105,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     remote_only = [flag for flag, given in (
         ("--zenoh", args.zenoh is not None), ("--zenoh-config", bool(args.zenoh_config)),
         ("--background", args.background), ("--realtime", args.realtime),
-        ("--action-per-step", args.action_per_step)) if given]
+        ("--action-per-step", args.action_per_step), ("--token-file", bool(args.token_file)),
+        ("--tls-ca", bool(args.tls_ca)), ("--tls", args.tls),
+        ("--tls-client-cert", bool(args.tls_client_cert))) if given]
     if remote_only:
         # A local demo is synchronous (see the README): these would be silently ignored.
         verb = "needs" if len(remote_only) == 1 else "need"
@@ -142,7 +145,8 @@ def _demo_remote(args: argparse.Namespace) -> int:
     task = load_task(args.task)
     try:
         client = RemoteAgent(task.name, server_address=args.server, planner=args.planner,
-                             settings=_parse_set(args.set), seed=args.seed)
+                             settings=_parse_set(args.set), seed=args.seed,
+                             **_client_security(args))
     except AgentError as e:
         print(f"recede: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -210,12 +214,17 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if args.reserve_cpus < 0:
         print(f"recede: --reserve-cpus must be >= 0, got {args.reserve_cpus}", file=sys.stderr)
         return EXIT_USAGE
+    if not args.max_model_memory > 0:
+        print(f"recede: --max-model-memory must be > 0 (MiB), got {args.max_model_memory:g}",
+              file=sys.stderr)
+        return EXIT_USAGE
     if args.no_zenoh and args.zenoh_config:
         print("recede: --no-zenoh and --zenoh-config exclude each other", file=sys.stderr)
         return EXIT_USAGE
     if not 0 <= args.zenoh_port <= 65535:
         print(f"recede: --zenoh-port must be in 0..65535, got {args.zenoh_port}", file=sys.stderr)
         return EXIT_USAGE
+    tls, token = _server_security(args)
     config = None
     if args.zenoh_config:
         config = load_config(args.zenoh_config)
@@ -224,7 +233,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         config = loopback_config(listen=[f"tcp/127.0.0.1:{port}"])
     try:
         return serve(args.host, args.port, args.workers, args.max_agents, zenoh_config=config,
-                     server_id=args.server_id, reserve_cpus=args.reserve_cpus)
+                     server_id=args.server_id, reserve_cpus=args.reserve_cpus, tls=tls,
+                     token=token, insecure=args.insecure,
+                     mutual_tls=args.tls_client_ca is not None,
+                     max_model_bytes=int(args.max_model_memory * MIB))
     except AddressInUseError as e:
         if e.transport == "gRPC":
             hint = "choose another --port, or --port 0 for a free one"
@@ -236,11 +248,45 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         return EXIT_USAGE
 
 
+def _server_security(args: argparse.Namespace):
+    """``recede serve``'s TLS credentials and token (None, None: plaintext, no token)."""
+    from recede.server.rpc.auth import load_token, server_credentials
+
+    if (args.tls_cert is None) != (args.tls_key is None):
+        _usage_error("--tls-cert and --tls-key go together")
+    if args.tls_client_ca is not None and args.tls_cert is None:
+        _usage_error("--tls-client-ca needs --tls-cert and --tls-key (mutual TLS is TLS)")
+    tls = None
+    if args.tls_cert is not None:
+        tls = server_credentials(args.tls_cert, args.tls_key, args.tls_client_ca)
+    return tls, load_token(args.token_file)
+
+
+def _client_security(args: argparse.Namespace) -> dict:
+    """The token and certificates a gRPC client command was given, as ``Agent`` keywords."""
+    from recede.client.channel import read_token
+
+    if (args.tls_client_cert is None) != (args.tls_client_key is None):
+        _usage_error("--tls-client-cert and --tls-client-key go together")
+    try:
+        token = read_token(args.token_file)
+    except ValueError as e:
+        _usage_error(str(e))
+    return {"token": token, "root_certificates": args.tls_ca, "tls": args.tls or None,
+            "private_key": args.tls_client_key, "certificate_chain": args.tls_client_cert}
+
+
 def _cmd_health(args: argparse.Namespace) -> int:
     import grpc
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-    with grpc.insecure_channel(args.address) as channel:
+    from recede.client.channel import open_channel
+
+    try:
+        channel = open_channel(args.address, **_client_security(args))
+    except ValueError as e:
+        _usage_error(str(e))
+    with channel:
         stub = health_pb2_grpc.HealthStub(channel)
         try:
             reply = stub.Check(health_pb2.HealthCheckRequest(service=args.service),
@@ -332,7 +378,25 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--zenoh-config", metavar="FILE",
                    help="with --server: like --zenoh, with a Zenoh JSON5 config (e.g. client "
                    "mode to a router)")
+    _client_security_options(p, "with --server: ")
     p.set_defaults(run=_cmd_demo)
+
+
+def _client_security_options(p: argparse.ArgumentParser, prefix: str = "") -> None:
+    """A gRPC client's token and TLS options (``demo --server``, ``health``)."""
+    g = p.add_argument_group("security", "For a server started with --token-file (or "
+                             "$RECEDE_TOKEN) and --tls-cert (see 'recede serve --help').")
+    g.add_argument("--token-file", metavar="FILE",
+                   help=f"{prefix}send the token in FILE as 'authorization: Bearer <token>' "
+                   "(default: $RECEDE_TOKEN, if set)")
+    g.add_argument("--tls-ca", metavar="FILE",
+                   help=f"{prefix}connect with TLS, trusting the CA certificates in FILE (PEM)")
+    g.add_argument("--tls", action="store_true",
+                   help=f"{prefix}connect with TLS, trusting the system's CAs")
+    g.add_argument("--tls-client-cert", metavar="FILE",
+                   help=f"{prefix}present this certificate (PEM) to a server that wants one "
+                   "(--tls-client-ca there); with --tls-client-key")
+    g.add_argument("--tls-client-key", metavar="FILE", help="the key of --tls-client-cert")
 
 
 def _add_serve(sub: argparse._SubParsersAction) -> None:
@@ -348,6 +412,10 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=50051, help="port (default 50051; 0 picks one)")
     p.add_argument("--workers", type=int, default=8, help="RPC worker threads (default 8)")
     p.add_argument("--max-agents", type=int, default=16, help="agents at once (default 16)")
+    p.add_argument("--max-model-memory", type=float, default=DEFAULT_MAX_MODEL_MIB, metavar="MB",
+                   help="memory (MiB) one client model sent with CreateAgent may make the server "
+                   "hold, estimated from the model before it compiles; a larger one is refused "
+                   f"with RESOURCE_EXHAUSTED (default {DEFAULT_MAX_MODEL_MIB})")
     p.add_argument("--reserve-cpus", type=int, default=BACKGROUND_RESERVED_CPUS, metavar="N",
                    help="CPUs background planning leaves to requests and the rest of the "
                    "machine; all agents' iterations share the others, one planning thread per "
@@ -367,6 +435,21 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
                    "to a router)")
     z.add_argument("--no-zenoh", action="store_true", help="turn streaming off")
     z.add_argument("--server-id", help="SERVER_ID in stream keys (default: the host name)")
+    s = p.add_argument_group(
+        "security", "TLS and a bearer token for gRPC (Zenoh's own TLS, users and access rules "
+        "go in --zenoh-config: see docker/zenoh/secure/). Listening beyond loopback needs both "
+        "TLS and a token, or --insecure.")
+    s.add_argument("--tls-cert", metavar="FILE", help="the server's certificate chain (PEM)")
+    s.add_argument("--tls-key", metavar="FILE", help="the server's private key (PEM)")
+    s.add_argument("--tls-client-ca", metavar="FILE",
+                   help="accept only clients with a certificate signed by these CAs (PEM; "
+                   "mutual TLS)")
+    s.add_argument("--token-file", metavar="FILE",
+                   help="require 'authorization: Bearer <token>' (the token in FILE) on every "
+                   "RPC but the health service (default: $RECEDE_TOKEN, if set)")
+    s.add_argument("--insecure", action="store_true",
+                   help="allow --host beyond loopback without TLS and a token (a network you "
+                   "trust)")
     p.set_defaults(run=_cmd_serve)
 
 
@@ -437,6 +520,7 @@ def _add_health(sub: argparse._SubParsersAction) -> None:
                    help="service to check: '' (the server), recede.v1.Agent, or "
                    "recede.v1.Agent/AGENT_ID")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds (default 5)")
+    _client_security_options(p)
     p.set_defaults(run=_cmd_health)
 
 
@@ -458,6 +542,14 @@ def _add_watch(sub: argparse._SubParsersAction) -> None:
                    help="streams to show, e.g. --key plan --key stats (default: all)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--interval", type=float, default=1.0, help="refresh period (default 1 s)")
+    g = p.add_argument_group(
+        "security", "For a router with a TLS listener and user/password authentication (see "
+        "docker/zenoh/secure/); the same can go in --zenoh-config instead.")
+    g.add_argument("--tls-ca", metavar="FILE",
+                   help="trust the CA certificates in FILE (PEM) for a tls/ endpoint")
+    g.add_argument("--zenoh-user", metavar="USER", help="Zenoh user name (usrpwd)")
+    g.add_argument("--zenoh-password-file", metavar="FILE",
+                   help="its password, in FILE (default: $RECEDE_ZENOH_PASSWORD, if set)")
     p.set_defaults(run=_cmd_watch)
 
 

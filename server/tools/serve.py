@@ -24,6 +24,8 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from recede.server.engine.background import BACKGROUND_RESERVED_CPUS
+from recede.server.engine.mujoco_log import route_mujoco_warnings
+from recede.server.rpc.auth import TokenInterceptor, check_exposure
 from recede.server.rpc.service import AgentService, _version
 from recede.v1 import agent_pb2, agent_pb2_grpc
 
@@ -112,7 +114,9 @@ class Server:
 def create_server(host: str = "127.0.0.1", port: int = 0, workers: int = 8,
                   max_agents: int = 16, nthread: int | None = None, zenoh_config=None,
                   server_id: str | None = None,
-                  reserve_cpus: int = BACKGROUND_RESERVED_CPUS) -> Server:
+                  reserve_cpus: int = BACKGROUND_RESERVED_CPUS,
+                  tls: grpc.ServerCredentials | None = None, token: str | None = None,
+                  insecure: bool = False, max_model_bytes: int | None = None) -> Server:
     """Builds and starts a server bound to ``host:port`` (port 0 picks a free one).
 
     Args:
@@ -126,11 +130,20 @@ def create_server(host: str = "127.0.0.1", port: int = 0, workers: int = 8,
         zenoh_config: a ``zenoh.Config`` to stream agents with
             (:mod:`recede.protocol.zenoh_config`); None: no streaming.
         server_id: the ``<server>`` chunk of stream keys (default: the host name).
+        tls: TLS credentials (:func:`~recede.server.rpc.auth.server_credentials`); None:
+            plaintext.
+        token: a bearer token every RPC but the health service must carry; None: no token.
+        insecure: allow a host beyond loopback without both ``tls`` and ``token``.
+        max_model_bytes: memory one client model may make the server hold (None: the
+            default of :class:`~recede.server.rpc.service.AgentService`).
 
     Raises:
+        InsecureExposureError: ``host`` is beyond loopback, without TLS and a token, and not
+            ``insecure`` (:func:`~recede.server.rpc.auth.check_exposure`).
         AddressInUseError: another process listens on the gRPC address or a Zenoh endpoint.
         RuntimeError: the address cannot be bound, or the Zenoh session cannot open.
     """
+    check_exposure(host, tls=tls is not None, token=token is not None, insecure=insecure)
     check_address(host, port)  # before Zenoh opens: a taken gRPC port fails first, and clearly
     streams = None
     if zenoh_config is not None:
@@ -147,14 +160,16 @@ def create_server(host: str = "127.0.0.1", port: int = 0, workers: int = 8,
                 raise AddressInUseError("Zenoh", endpoint.group(1) if endpoint else "") from None
             raise RuntimeError(re.sub(r" at \S+\.rs:\d+\.?", "", str(e))) from None
     try:
-        return _start(host, port, workers, max_agents, nthread, streams, reserve_cpus)
+        return _start(host, port, workers, max_agents, nthread, streams, reserve_cpus, tls,
+                      token, max_model_bytes=max_model_bytes)
     except BaseException:
         if streams is not None:
             streams.close()
         raise
 
 
-def _start(host, port, workers, max_agents, nthread, streams, reserve_cpus) -> Server:
+def _start(host, port, workers, max_agents, nthread, streams, reserve_cpus, tls=None,
+           token=None, max_model_bytes=None) -> Server:
     health_servicer = health.HealthServicer(
         experimental_non_blocking=True,
         experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=1))
@@ -178,8 +193,9 @@ def _start(host, port, workers, max_agents, nthread, streams, reserve_cpus) -> S
             version=info.version, server_id=streams.server_id, streaming=True,
             zenoh_listen=settings.listen, zenoh_connect=settings.connect,
             zenoh_mode=settings.mode)
+    model_budget = {} if max_model_bytes is None else {"max_model_bytes": max_model_bytes}
     service = AgentService(max_agents=max_agents, nthread=nthread, reserve_cpus=reserve_cpus,
-                           on_change=on_change, server_info=info)
+                           on_change=on_change, server_info=info, **model_budget)
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="recede-rpc"),
         options=[("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
@@ -187,13 +203,16 @@ def _start(host, port, workers, max_agents, nthread, streams, reserve_cpus) -> S
                  # gRPC turns SO_REUSEPORT on by default: a second server on a taken port would
                  # bind it too, silently, and the kernel would split the clients between them.
                  ("grpc.so_reuseport", 0)],
+        interceptors=[TokenInterceptor(token)] if token is not None else (),
     )
     agent_pb2_grpc.add_AgentServicer_to_server(service, server)
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(
         (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
     try:
-        bound = server.add_insecure_port(f"{host}:{port}")
+        address = f"{host}:{port}"
+        bound = (server.add_secure_port(address, tls) if tls is not None
+                 else server.add_insecure_port(address))
     except RuntimeError:  # gRPC says only "Failed to bind"; taken since check_address?
         bound = 0
     if bound == 0:
@@ -206,19 +225,25 @@ def _start(host, port, workers, max_agents, nthread, streams, reserve_cpus) -> S
 
 
 def serve(host: str, port: int, workers: int, max_agents: int, zenoh_config=None,
-          server_id: str | None = None, reserve_cpus: int = BACKGROUND_RESERVED_CPUS) -> int:
+          server_id: str | None = None, reserve_cpus: int = BACKGROUND_RESERVED_CPUS,
+          tls: grpc.ServerCredentials | None = None, token: str | None = None,
+          insecure: bool = False, mutual_tls: bool = False,
+          max_model_bytes: int | None = None) -> int:
     """Runs a server until SIGTERM or SIGINT.
 
-    Prints ``recede zenoh: ...`` (when streaming) and then ``recede listening on HOST:PORT``
-    once ready.
+    Prints ``recede zenoh: ...`` (when streaming), ``recede security: ...`` (with TLS or a
+    token) and then ``recede listening on HOST:PORT`` once ready. ``tls``, ``token`` and
+    ``insecure`` are :func:`create_server`'s; ``mutual_tls`` only says so in that line.
     """
     logging.basicConfig(level=logging.INFO, format="recede: %(levelname)s: %(message)s")
+    route_mujoco_warnings()  # into this log, rate-limited; no MUJOCO_LOG.TXT in the cwd
     if zenoh_config is not None:
         import zenoh
 
         zenoh.init_log_from_env_or("error")  # RUST_LOG overrides
     server = create_server(host, port, workers, max_agents, zenoh_config=zenoh_config,
-                           server_id=server_id, reserve_cpus=reserve_cpus)
+                           server_id=server_id, reserve_cpus=reserve_cpus, tls=tls,
+                           token=token, insecure=insecure, max_model_bytes=max_model_bytes)
     if server.streams is not None:
         settings = server.streams.info.settings
         where = []
@@ -235,9 +260,28 @@ def serve(host: str, port: int, workers: int, max_agents: int, zenoh_config=None
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
+    if tls is not None or token is not None:
+        said = [("TLS with client certificates" if mutual_tls else "TLS") if tls else "no TLS",
+                "bearer token on every RPC but health" if token else "no token"]
+        print(f"recede security: {', '.join(said)}", flush=True)
     shown = f"[{host}]" if ":" in host else host
     print(f"recede listening on {shown}:{server.port}", flush=True)
     stop.wait()
     print("recede: shutting down", file=sys.stderr, flush=True)
+    # Whatever runs (a handler inside a long iteration, a stuck client), the process ends
+    # within SHUTDOWN_SECONDS of the signal: past it, exit without waiting for threads.
+    watchdog = threading.Timer(SHUTDOWN_SECONDS, _exit_now)
+    watchdog.daemon = True
+    watchdog.start()
     server.stop(grace=2.0)
     return 0
+
+
+# Seconds from SIGTERM (or SIGINT) to the end of the process at most.
+SHUTDOWN_SECONDS = 4.5
+
+
+def _exit_now() -> None:
+    print(f"recede: still busy {SHUTDOWN_SECONDS:g} s after the signal; exiting now",
+          file=sys.stderr, flush=True)
+    os._exit(1)

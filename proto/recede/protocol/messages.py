@@ -71,15 +71,17 @@ def parameter_message(value: float | str) -> pb.TaskParameterValue:
     return pb.TaskParameterValue(numeric=float(value))
 
 
-def stats_message(stats: object | None, rate: float = 0.0) -> pb.PlannerStats:
+def stats_message(stats: object | None, rate: float = 0.0,
+                  planning_error: str = "") -> pb.PlannerStats:
     """A PlannerStats message (all zeros before the first iteration).
 
     Args:
         stats: a planner iteration's statistics (``IterationStats``), or None.
         rate: planner iterations per second.
+        planning_error: why background planning stopped ("" if it did not fail).
     """
     if stats is None:
-        return pb.PlannerStats(iterations_per_second=rate)
+        return pb.PlannerStats(iterations_per_second=rate, planning_error=planning_error)
     finite = math.isfinite
     return pb.PlannerStats(
         iterations=stats.iteration,
@@ -90,6 +92,7 @@ def stats_message(stats: object | None, rate: float = 0.0) -> pb.PlannerStats:
         iteration_seconds=stats.total_seconds,
         phases=dict(stats.phases),
         iterations_per_second=rate,
+        planning_error=planning_error,
     )
 
 

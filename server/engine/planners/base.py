@@ -199,6 +199,19 @@ class Planner(abc.ABC):
         self.settings = settings
         self.rng = rng
 
+    @classmethod
+    def candidates(cls, settings: Any) -> int:
+        """Rollouts over the whole horizon that one iteration simulates, at most.
+
+        It bounds an iteration's work (``limits.MAX_ROLLOUT_STEPS``). By default the settings'
+        ``trajectories`` or ``num_rollouts`` (one rollout if neither); a planner that simulates
+        more says so here.
+        """
+        for name in ("trajectories", "num_rollouts"):
+            if hasattr(settings, name):
+                return int(getattr(settings, name))
+        return 1
+
     @abc.abstractmethod
     def reset(self, initial_action: np.ndarray | None = None) -> None:
         """Forgets the plan; the next actions are ``initial_action`` (or zeros, clamped).

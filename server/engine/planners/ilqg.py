@@ -64,9 +64,11 @@ class ILQGSettings:
         0, kind=int, choices={0: "control", 1: "state-control", 2: "value", 3: "none"},
         doc="where the backward pass regularises")
     derivative_skip: int = setting(
-        0, kind=int, lower=0, doc="differentiate every (skip+1)-th knot, interpolate the rest")
+        0, kind=int, lower=0, upper=511,
+        doc="differentiate every (skip+1)-th knot, interpolate the rest")
     fd_epsilon: float = setting(
-        1e-6, lower=0.0, lower_open=True, doc="finite-difference step of mjd_transitionFD")
+        1e-6, lower=0.0, lower_open=True, upper=1.0,
+        doc="finite-difference step of mjd_transitionFD")
     fd_centered: bool = setting(False, kind=bool, doc="centred (1) or forward (0) differences")
     min_linesearch_step: float = setting(
         1e-3, lower=0.0, lower_open=True, upper=1.0, doc="smallest line-search step")
