@@ -270,8 +270,6 @@ def test_every_rpc_answers_random_requests_precisely(env):
             code = "OK"
         except grpc.RpcError as e:
             code = e.code().name
-            if os.environ.get("FUZZ_DEBUG"):
-                print("DBG", method, code, e.details()[:150])
             assert e.code() not in (grpc.StatusCode.INTERNAL, grpc.StatusCode.UNKNOWN), (
                 method, str(request)[:2000], e.details())
         took = time.monotonic() - t0
