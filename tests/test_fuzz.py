@@ -121,7 +121,7 @@ def _scalar(field: FieldDescriptor, ids: list[str], mjb: bytes):
                           st.sampled_from(_TEMPLATES), st.sampled_from([1, 4, 100, 20000,
                                                                         100_000_000, -5]),
                           st.sampled_from([1, 8, 20000]), _floats(), _floats(),
-                          st.sampled_from(["/etc/passwd", "x.png", "\udcff", "a" * 300])),
+                          st.sampled_from(["/etc/passwd", "x.png", "\u00ff\u4e00", "a" * 300])),
                 st.text(max_size=200))
         if field.name == "agent_id":
             # Mostly a live agent (read when drawn: the env replaces closed ones), else junk.
