@@ -18,6 +18,8 @@ from pathlib import Path
 
 import grpc
 
+from recede.protocol.secrets import read_secret
+
 #: Where the command-line clients read a token from when no ``--token-file`` is given (the same
 #: variable ``recede serve`` reads).
 TOKEN_ENV = "RECEDE_TOKEN"
@@ -36,22 +38,12 @@ def _pem(what: str, value: Pem | None) -> bytes | None:
 
 
 def read_token(path: str | os.PathLike | None = None) -> str | None:
-    """A token from a file (its first line, stripped), else from ``$RECEDE_TOKEN``, else None.
+    """A token from a file (stripped), else from ``$RECEDE_TOKEN``, else None.
 
     Raises:
         ValueError: the file cannot be read or holds an empty token.
     """
-    if path is None:
-        token = os.environ.get(TOKEN_ENV)
-        return token.strip() if token and token.strip() else None
-    try:
-        token = Path(path).read_text(encoding="utf-8").strip()
-    except (OSError, UnicodeDecodeError) as e:
-        raise ValueError(f"--token-file {path}: cannot read it: "
-                         f"{getattr(e, 'strerror', None) or e}") from None
-    if not token:
-        raise ValueError(f"--token-file {path}: the token is empty")
-    return token
+    return read_secret(path, "--token-file", TOKEN_ENV)
 
 
 class _BearerToken(grpc.UnaryUnaryClientInterceptor, grpc.UnaryStreamClientInterceptor,

@@ -9,7 +9,6 @@ and vanish with their liveliness tokens. On a terminal the view redraws in place
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import threading
 import time as _time
@@ -17,6 +16,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from recede.client.stream import Received, Streams
+from recede.protocol.secrets import read_secret
 from recede.protocol.streams import OUTPUT_STREAMS, ROOT
 
 
@@ -110,21 +110,12 @@ PASSWORD_ENV = "RECEDE_ZENOH_PASSWORD"
 
 
 def zenoh_password(path: str | None) -> str | None:
-    """The Zenoh password: the file's first line (stripped), else ``$RECEDE_ZENOH_PASSWORD``.
+    """The Zenoh password: the file's text (stripped), else ``$RECEDE_ZENOH_PASSWORD``.
 
     Raises:
         ValueError: the file cannot be read or is empty.
     """
-    if path is None:
-        return os.environ.get(PASSWORD_ENV) or None
-    try:
-        password = Path(path).read_text(encoding="utf-8").strip()
-    except (OSError, UnicodeDecodeError) as e:
-        raise ValueError(f"--zenoh-password-file {path}: cannot read it: "
-                         f"{getattr(e, 'strerror', None) or e}") from None
-    if not password:
-        raise ValueError(f"--zenoh-password-file {path}: the password is empty")
-    return password
+    return read_secret(path, "--zenoh-password-file", PASSWORD_ENV)
 
 
 def watch(args: argparse.Namespace) -> int:

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import grpc
 
+from recede.protocol.secrets import read_secret
+
 #: The environment variable the server and the command-line clients read the token from when
 #: no token file is given.
 TOKEN_ENV = "RECEDE_TOKEN"
@@ -50,20 +52,17 @@ def load_token(path: str | os.PathLike | None = None,
         RuntimeError: the file cannot be read, or the token is empty or holds whitespace or
             characters that cannot travel in a gRPC header.
     """
-    if path is not None:
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as e:
-            raise RuntimeError(f"--token-file {path}: cannot read it: "
-                               f"{getattr(e, 'strerror', None) or e}") from None
-        token, source = text.strip(), f"--token-file {path}"
-    else:
-        value = (os.environ if environ is None else environ).get(TOKEN_ENV)
-        if value is None:
-            return None
-        token, source = value.strip(), f"${TOKEN_ENV}"
-    if not token:
-        raise RuntimeError(f"{source}: the token is empty")
+    environ = os.environ if environ is None else environ
+    if path is None and TOKEN_ENV in environ and not environ[TOKEN_ENV].strip():
+        # Set but blank: a mistake, not a wish to run without a token.
+        raise RuntimeError(f"${TOKEN_ENV}: the token is empty")
+    try:
+        token = read_secret(path, "--token-file", TOKEN_ENV, environ)
+    except ValueError as e:
+        raise RuntimeError(str(e)) from None
+    if token is None:
+        return None
+    source = f"--token-file {path}" if path is not None else f"${TOKEN_ENV}"
     # Header values are printable ASCII; a token with a space or newline could never match.
     if not all(33 <= ord(c) <= 126 for c in token):
         raise RuntimeError(f"{source}: the token must be printable ASCII without spaces")
