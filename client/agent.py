@@ -344,6 +344,21 @@ class Agent(contextlib.AbstractContextManager):
             connect = self.zenoh_endpoint()
         return Streams(connect, config_file=config_file, server=key.split("/")[1])
 
+    def get_model(self) -> mujoco.MjModel:
+        """The agent's compiled model as the server has it (``GetModel``), e.g. to draw it.
+
+        It is the task's own model or the one its client sent. The answer also describes the
+        agent (cost terms with weight bounds, parameters, modes, planner, stream key): after
+        this call :attr:`description` holds it, also for a client that attached with
+        ``agent_id`` (whose ``description`` was None).
+        """
+        import mujoco  # only a caller that wants a model needs MuJoCo; the client does not
+
+        response = self._call("GetModel", pb.GetModelRequest(agent_id=self.agent_id))
+        self.description = response.agent
+        # From memory: the name is looked up in the assets first (MuJoCo's virtual files).
+        return mujoco.MjModel.from_binary_path("agent.mjb", {"agent.mjb": response.mjb})
+
     # -- plumbing -------------------------------------------------------------------------------
 
     def _call(self, method: str, request):

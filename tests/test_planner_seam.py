@@ -283,8 +283,10 @@ def test_plugins_join_the_registry_after_the_builtins(plugins):
     assert settings_by_prefix()["uniform"] is UniformSettings
     assert planner_class(PLUGIN_INDEX_START) is Indexed
     assert UniformPlanner.index == NO_INDEX
-    with pytest.raises(NotFoundError, match=r"'-1 \(\?\)' not found; available: 0 \(sampling\), "
-                                            r"1 \(gradient\), 2 \(ilqg\), 100 \(indexed\)$"):
+    builtins = ", ".join(rf"{c.index} \({c.name}\)" for c in BUILTIN_PLANNERS.values())
+    assert builtins.startswith(r"0 \(sampling\), 1 \(gradient\), 2 \(ilqg\)")
+    with pytest.raises(NotFoundError,
+                       match=rf"'-1 \(\?\)' not found; available: {builtins}, 100 \(indexed\)$"):
         planner_class(NO_INDEX)  # chosen by name only
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import PointTask, make_task, point_xml
 
+from recede.protocol.policy import FeedbackPolicy
 from recede.server.engine.agent import Agent
 from recede.server.engine.cost import evaluate
 from recede.server.engine.errors import NotFoundError
@@ -42,10 +43,19 @@ def test_same_seed_same_plan(planner):
         assert not np.array_equal(other.get_action(), plans[0][0])
 
 
+NOISY = {
+    "sampling": {"sampling_exploration": 5.0},
+    "cross_entropy": {"cross_entropy_exploration": 5.0, "cross_entropy_std_min": 5.0},
+    "mppi": {"mppi_exploration": 5.0},
+    "sample_gradient": {"sample_gradient_exploration": 5.0},
+    "robust_sampling": {"sampling_exploration": 5.0},
+}
+
+
 @pytest.mark.parametrize("planner", NAMES)
 def test_actions_within_ctrlrange(planner):
-    # Sampling's noise far beyond the range (the others have no such setting).
-    noisy = {"sampling_exploration": 5.0} if planner == "sampling" else {}
+    # Noise far beyond the range, for the planners that sample.
+    noisy = NOISY.get(planner, {})
     agent = _agent(planner, **noisy)
     lo, hi = agent.model.actuator_ctrlrange.T
     for _ in range(5):
@@ -93,7 +103,9 @@ def test_failed_rollouts_are_handled(planner):
             r[rollout.ctrl[..., 0].max(axis=1) > 0.1] = np.nan
             return r
 
-    agent = _agent(planner, task=make_task(point_xml(), Explodes))
+    # Cross entropy's noise shrinks to std_min (0.01): a wider floor keeps it exploring.
+    wider = {"cross_entropy_std_min": 0.1} if planner == "cross_entropy" else {}
+    agent = _agent(planner, task=make_task(point_xml(), Explodes), **wider)
     for _ in range(5):
         stats = agent.planner_step()
         assert np.isfinite(stats.best_return)
@@ -151,11 +163,13 @@ def test_sampling_second_exploration_value():
 def test_planner_lookup():
     assert planner_class("Sampling") is SamplingPlanner and planner_class(0) is SamplingPlanner
     assert planner_class("iLQG") is PLANNERS["ilqg"] and planner_class(2) is PLANNERS["ilqg"]
-    with pytest.raises(NotFoundError, match=r"planner index '3 \(ilqs\)' not found; available: 0"):
-        planner_class(3)
+    assert planner_class(4) is PLANNERS["robust_sampling"]
+    with pytest.raises(NotFoundError, match=r"planner index '8 \(\?\)' not found; available: 0"):
+        planner_class(8)
+    assert planner_class("MPPI") is PLANNERS["mppi"] and planner_class(7) is PLANNERS["mppi"]
     with pytest.raises(NotFoundError,
-                       match=f"planner 'mppi' not found; available: {', '.join(PLANNERS)}$"):
-        planner_class("mppi")
+                       match=f"planner 'cem' not found; available: {', '.join(PLANNERS)}$"):
+        planner_class("cem")
 
 
 @pytest.mark.parametrize("planner", DERIVATIVE_PLANNERS)
@@ -181,6 +195,11 @@ FEW_CANDIDATES = {
     "sampling": {"sampling_trajectories": 2},
     "gradient": {"gradient_trajectories": 2},
     "ilqg": {"ilqg_num_rollouts": 1},
+    "cross_entropy": {"cross_entropy_trajectories": 2},
+    "mppi": {"mppi_trajectories": 2},
+    "sample_gradient": {"sample_gradient_samples": 2},
+    "ilqs": {"sampling_trajectories": 2, "ilqg_num_rollouts": 1},
+    "robust_sampling": {"sampling_trajectories": 4, "robust_repetitions": 2},
 }
 
 
@@ -272,13 +291,31 @@ ROLLOUTS = {
     "sampling": lambda s: s.trajectories,
     "gradient": lambda s: 1 + s.trajectories,
     "ilqg": lambda s: 1 + s.num_rollouts,
+    # The averaging planners roll their new plan out once more.
+    "cross_entropy": lambda s: s.trajectories + 1,
+    "mppi": lambda s: s.trajectories + 1,
+    "sample_gradient": lambda s: s.samples,
+    # Sampling improved (from rest, the first iteration), so iLQG did not run.
+    "ilqs": lambda s: s.sampling.trajectories,
+    # From rest every candidate improves on the nominal: the n best are re-ranked on K copies.
+    "robust_sampling": lambda s: s.trajectories + s.reranked * s.repetitions * (s.reranked > 1),
 }
 PHASES = {
     "sampling": {"rollout"},
     "gradient": {"nominal", "derivatives", "derivatives.transition", "linesearch"},
     "ilqg": {"nominal", "derivatives", "backward", "linesearch", "derivatives.transition",
              "derivatives.residual", "derivatives.cost"},
+    "cross_entropy": {"rollout", "plan_rollout"},
+    "mppi": {"rollout", "plan_rollout"},
+    "sample_gradient": {"rollout"},
+    "robust_sampling": {"rollout"},
+    "ilqs": {"convert", "sampling.rollout", "ilqg.nominal", "ilqg.derivatives", "ilqg.backward",
+             "ilqg.linesearch", "ilqg.derivatives.transition", "ilqg.derivatives.residual",
+             "ilqg.derivatives.cost"},
 }
+# A first iteration's phases where they depend on the outcome: from rest, iLQS's sampling
+# improves, so iLQG does not run.
+FIRST_PHASES = {"ilqs": {"sampling.rollout"}}
 
 
 @pytest.mark.parametrize("planner", NAMES)
@@ -292,7 +329,7 @@ def test_iteration_statistics(planner):
     assert all(0.0 <= v <= stats.total_seconds for v in stats.phases.values())
     assert stats.rollouts == ROLLOUTS[planner](agent.planner.settings)
     # Phase names are part of the API (GetPlannerStats, the stats stream).
-    assert set(stats.phases) == PHASES[planner]
+    assert set(stats.phases) == FIRST_PHASES.get(planner, PHASES[planner])
     assert stats.rollouts >= 1 and stats.failed == 0
     traj = agent.best_trajectory()
     np.testing.assert_array_equal(traj.term_values.shape, (len(traj.times), 2))
@@ -400,7 +437,7 @@ def test_plans_stay_within_the_control_range(planner):
     for _ in range(5):
         agent.planner_step()
         policy = agent.planner.policy
-        nodes = policy.values if planner == "gradient" else policy.nominal.values
+        nodes = policy.nominal.values if isinstance(policy, FeedbackPolicy) else policy.values
         assert np.all(nodes >= lo) and np.all(nodes <= hi)
     assert np.any(np.isclose(nodes, lo) | np.isclose(nodes, hi))
 

@@ -46,8 +46,9 @@ _SMALL = {"agent_horizon": 0.2, "sampling_trajectories": 8, "gradient_trajectori
 
 def small(planner: str) -> dict:
     """Small settings for ``planner``: the agent's and its own (another's are refused)."""
-    prefix = PLANNERS[planner].prefix + "_"
-    return {k: v for k, v in _SMALL.items() if k.startswith(("agent_", prefix))}
+    cls = PLANNERS[planner]
+    prefixes = tuple(p + "_" for p in (cls.prefix, *cls.shared_prefixes))
+    return {k: v for k, v in _SMALL.items() if k.startswith(("agent_", *prefixes))}
 # A second joint layout with both kinds of quaternion: a free body carrying a ball joint.
 FREE_BALL_XML = """
 <mujoco>

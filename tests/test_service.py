@@ -134,7 +134,7 @@ def test_planner_control(stub, cartpole):
     (pb.SetTaskParametersRequest(agent_id="{id}", parameters={
         "Goal": pb.TaskParameterValue(numeric=9.0)}), grpc.StatusCode.OUT_OF_RANGE, "[-1.5, 1.5]"),
     (pb.SetModeRequest(agent_id="{id}", mode="Run"), grpc.StatusCode.NOT_FOUND, "default_mode"),
-    (pb.SetPlannerRequest(agent_id="{id}", planner="mppi"), grpc.StatusCode.NOT_FOUND, "ilqg"),
+    (pb.SetPlannerRequest(agent_id="{id}", planner="dial_mpc"), grpc.StatusCode.NOT_FOUND, "mppi"),
     (pb.GetStateRequest(agent_id="nope"), grpc.StatusCode.NOT_FOUND, "agent 'nope' not found"),
 ])
 def test_errors_have_status_codes_and_change_nothing(stub, cartpole, request_, code, text):
@@ -1149,9 +1149,8 @@ def test_close_that_loses_a_race_is_not_found(host):
 
 
 def test_catalogue_details(stub):
-    from recede.server.engine.planners import PLANNERS
+    from recede.server.engine.planners import PLANNERS, documented_settings
     from recede.server.engine.registry import task_definition
-    from recede.server.engine.settings import documented
 
     tasks = {t.task_id: t for t in stub.ListTasks(pb.ListTasksRequest(), timeout=TIMEOUT).tasks}
     cartpole = tasks["cartpole"]
@@ -1168,7 +1167,7 @@ def test_catalogue_details(stub):
     for p in planners:
         cls = PLANNERS[p.name]
         assert [(s.name, s.doc) for s in p.settings] == [
-            (n, doc) for n, _, doc in documented(cls.settings_type, cls.prefix)]
+            (n, doc) for n, _, doc in documented_settings(cls)]
         assert all(s.doc for s in p.settings), p.name
 
 

@@ -51,7 +51,7 @@ from recede.server.engine.limits import (
 )
 from recede.server.engine.listeners import AgentListener, Listeners
 from recede.server.engine.parameters import CostConfig
-from recede.server.engine.planners import IterationStats, Planner, Trajectory
+from recede.server.engine.planners import IterationStats, Planner, Trajectory, settings_numerics
 from recede.server.engine.planning import build_planning
 from recede.server.engine.registry import load_task
 from recede.server.engine.settings import AgentSettings, to_numerics
@@ -173,7 +173,8 @@ class Agent:
     def planner_settings(self) -> dict[str, tuple[float, ...]]:
         """The active planner's and the agent's settings, by full numeric name."""
         out = to_numerics(self.settings, "agent")
-        out.update(to_numerics(self.planner.settings, self.planner.prefix))
+        out.update(settings_numerics(type(self.planner), self.planner.settings,
+                                     getattr(self.planner.problem, "robust", None)))
         out["task_risk"] = (self._config.risk,)
         return out
 

@@ -7,6 +7,7 @@ The plant keeps the task's model; planning uses a copy with ``agent_timestep``,
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -20,10 +21,13 @@ from recede.server.engine.parameters import CostConfig
 from recede.server.engine.planners import (
     Planner,
     PlanningProblem,
+    RobustSettings,
     planner_class,
     planner_settings,
+    reads_robust,
     settings_by_prefix,
 )
+from recede.server.engine.planners.robust import ROBUST_PREFIX
 from recede.server.engine.rollout import RolloutEngine
 from recede.server.engine.settings import (
     AgentSettings,
@@ -59,6 +63,37 @@ def _normalise_settings(
         values = tuple(float(v) for v in np.atleast_1d(np.asarray(value, dtype=float)))
         out[name] = values
     return out
+
+
+ROBUST = ROBUST_PREFIX
+
+
+def _robust_settings(
+    task_numerics: Mapping[str, tuple[float, ...]], overrides: Mapping[str, tuple[float, ...]]
+) -> RobustSettings:
+    """The ``robust_*`` settings a sampling-based planner reads: the task's, then the overrides.
+
+    The task file may also set robust sampling's own ``robust_*`` settings (read by that planner
+    only, so skipped here); an override of one is refused.
+
+    Raises:
+        InvalidArgumentError: an override of a setting this planner does not read, or a bad one.
+        OutOfRangeError: a value out of range.
+    """
+    names = {f"{ROBUST}_{f.name}" for f in dataclasses.fields(RobustSettings)}
+    for name in overrides:
+        if name.startswith(ROBUST + "_") and name not in names:
+            raise InvalidArgumentError(
+                f"setting '{name}' is robust sampling's only; sampling-based planners read "
+                f"{', '.join(sorted(names))}")
+    try:
+        robust = parse_settings(RobustSettings, ROBUST,
+                                {k: v for k, v in task_numerics.items() if k in names})
+        return parse_settings(RobustSettings, ROBUST, overrides, base=robust)
+    except SettingsRangeError as e:
+        raise OutOfRangeError(str(e)) from None
+    except SettingsError as e:
+        raise InvalidArgumentError(str(e)) from None
 
 
 def build_planning(
@@ -98,14 +133,24 @@ def build_planning(
         raise OutOfRangeError(str(e)) from None
     except SettingsError as e:
         raise InvalidArgumentError(str(e)) from None
-    # Another planner's setting would be silently ignored: say so instead.
+    # Every sampling-based planner reads the robust_* settings of robust planning (the template's)
+    # besides its own; robust sampling owns them, with its own defaults.
+    robust = RobustSettings()
+    reads = reads_robust(cls)
+    if reads:
+        robust = _robust_settings(spec.planner_numerics, overrides)
+    # Another planner's setting would be silently ignored: say so instead. A planner may read
+    # other planners' settings too (its shared_prefixes: iLQS reads sampling_* and ilqg_*).
+    accepted = (cls.prefix, *cls.shared_prefixes, *((ROBUST,) if reads else ()))
     for name in overrides:
         other = next((p for p in settings_by_prefix() if name.startswith(p + "_")), None)
-        if other is not None and other != cls.prefix:
+        if other is not None and other not in accepted:
+            reads = ", ".join(f"'{p}_*'" for p in accepted)
             raise InvalidArgumentError(
                 f"setting '{name}' belongs to the '{other}_*' settings, but the planner is "
-                f"'{cls.name}' (settings '{cls.prefix}_*')")
-    candidates = cls.candidates(planner_config)
+                f"'{cls.name}' (settings {reads})")
+    candidates = (cls.candidates(planner_config, robust) if reads
+                  else cls.candidates(planner_config))
     work = candidates * agent_settings.horizon_steps
     if work > MAX_ROLLOUT_STEPS:
         raise OutOfRangeError(
@@ -137,6 +182,7 @@ def build_planning(
         horizon_steps=agent_settings.horizon_steps,
         ctrl_lower=task.model.actuator_ctrlrange[:, 0].copy(),
         ctrl_upper=task.model.actuator_ctrlrange[:, 1].copy(),
+        robust=robust,
     )
     try:
         new_planner = cls(problem, planner_config, np.random.default_rng(seed))

@@ -117,6 +117,9 @@ class RolloutEngine:
         self._control_spec = spec
         self._control_offsets = state_offsets(model, spec)
         self._ncontrol = mujoco.mj_stateSize(model, spec)
+        # With applied wrenches (robust planning's pushes) the control also carries xfrc_applied.
+        push = spec | int(_S.mjSTATE_XFRC_APPLIED)
+        self._push_spec = (push, state_offsets(model, push), mujoco.mj_stateSize(model, push))
         offsets = state_offsets(model, int(FULLPHYSICS))
         self._time = offsets[int(_S.mjSTATE_TIME)].start
         self._qpos = offsets[int(_S.mjSTATE_QPOS)]
@@ -150,18 +153,22 @@ class RolloutEngine:
             pool.close()
         self._pools.clear()
 
-    def _buffers_for(self, B: int, T: int) -> tuple[np.ndarray, ...]:
-        if (B, T) not in self._buffers:
+    def _buffers_for(self, B: int, T: int, push: bool = False) -> tuple[np.ndarray, ...]:
+        key = (B, T, push) if push else (B, T)
+        if key not in self._buffers:
             m = self.model
-            self._buffers[(B, T)] = (
-                np.zeros((B, T, self._ncontrol)),  # control input
+            self._buffers[key] = (
+                np.zeros((B, T, self._push_spec[2] if push else self._ncontrol)),  # control input
                 np.zeros((B, T, self.nstate)),  # rollout state output
                 np.zeros((B, T, m.nsensordata)),  # rollout sensordata output
                 np.zeros((B, T, self.nstate)),  # knot states
                 np.zeros((B, self.nstate)),  # start states (the fast path does not broadcast)
                 [m] * B,  # one model per rollout, as the fast path expects
             )
-        return self._buffers[(B, T)]
+        return self._buffers[key]
+
+    def _spec_of(self, control: np.ndarray) -> int:
+        return self._control_spec if control.shape[2] == self._ncontrol else self._push_spec[0]
 
     def _run_part(self, k: int, part: slice, x0, control, out) -> None:
         state, sensordata, models = out
@@ -170,7 +177,7 @@ class RolloutEngine:
             self._datas[k],
             x0[part],
             control[part],
-            control_spec=self._control_spec,
+            control_spec=self._spec_of(control),
             skip_checks=True,
             nstep=control.shape[1],
             state=state[part],
@@ -183,7 +190,8 @@ class RolloutEngine:
         Args:
             execution: how to spread the batch.
             x0: ``(B, nstate)`` start states.
-            control: ``(B, nstep, ncontrol)`` controls in this engine's control spec.
+            control: ``(B, nstep, ncontrol)`` controls in this engine's control spec (with
+                ``xfrc_applied`` appended where the last axis is that spec's size).
             out: ``(state, sensordata, models)``: output arrays and ``B`` models.
         """
         B = x0.shape[0]
@@ -196,7 +204,7 @@ class RolloutEngine:
                                   [mujoco.MjData(self.model) for _ in range(n)])
             pool, datas = self._pools[n]
             state, sensordata, models = out
-            pool.rollout(models, datas, x0, control, control_spec=self._control_spec,
+            pool.rollout(models, datas, x0, control, control_spec=self._spec_of(control),
                          skip_checks=True, nstep=control.shape[1], state=state,
                          sensordata=sensordata)
         else:
@@ -241,12 +249,22 @@ class RolloutEngine:
         self._executions[(B, T)] = choice
         return choice
 
-    def rollout(self, start: State, actions: np.ndarray) -> tuple[Rollout, np.ndarray]:
+    def rollout(
+        self,
+        start: State,
+        actions: np.ndarray,
+        models: list[mujoco.MjModel] | None = None,
+        xfrc_applied: np.ndarray | None = None,
+    ) -> tuple[Rollout, np.ndarray]:
         """Rolls out ``B`` action sequences of ``T`` knots from ``start``.
 
         Args:
             start: the start state (time, qpos, qvel, act, mocap, userdata).
             actions: ``(B, T, nu)`` the action at each knot.
+            models: ``B`` models, one per rollout (copies of this engine's model with other
+                parameters: robust planning's randomised copies); None for the model itself.
+            xfrc_applied: ``(B, T, nbody, 6)`` wrenches applied at each knot's step (N, N m);
+                None for none.
 
         Returns:
             ``(rollout, failed)``: the knots as a :class:`Rollout` whose arrays are views into
@@ -254,9 +272,16 @@ class RolloutEngine:
         """
         m = self.model
         B, T, _ = actions.shape
-        control, state_out, sensor_out, knots, x0, models = self._buffers_for(B, T)
-        offs = self._control_offsets
+        push = xfrc_applied is not None
+        control, state_out, sensor_out, knots, x0, own_models = self._buffers_for(B, T, push)
+        offs = self._push_spec[1] if push else self._control_offsets
         control[..., offs[int(_S.mjSTATE_CTRL)]] = actions
+        if push:
+            control[..., offs[int(_S.mjSTATE_XFRC_APPLIED)]] = xfrc_applied.reshape(B, T, -1)
+        if models is None:
+            models = own_models
+        elif len(models) != B:
+            raise ValueError(f"rollout: {len(models)} models for {B} rollouts")
         if m.nmocap:
             control[..., offs[int(_S.mjSTATE_MOCAP_POS)]] = start.mocap_pos.ravel()
             control[..., offs[int(_S.mjSTATE_MOCAP_QUAT)]] = start.mocap_quat.ravel()

@@ -55,6 +55,16 @@ def policy_response(policy, iteration: int, published: float) -> pb.GetPolicyRes
         policy_bytes(policy, iteration, published)))
 
 
+def model_bytes(model) -> bytes:
+    """A compiled model's ``mj_saveModel`` bytes (GetModel's ``mjb``)."""
+    import mujoco
+    import numpy as np
+
+    buffer = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
+    mujoco.mj_saveModel(model, None, buffer)
+    return buffer.tobytes()
+
+
 def describe_agent(agent_id: str, agent, stream_key: str = "") -> pb.CreateAgentResponse:
     """What CreateAgent returns: dimensions, cost terms, parameters and modes."""
     import mujoco

@@ -31,9 +31,9 @@ from recede.server.engine.errors import (
     OutOfRangeError,
 )
 from recede.server.engine.limits import MAX_ITERATIONS_PER_CALL, MAX_PLANNING_SECONDS
-from recede.server.engine.planners import PLANNERS, planner_class
+from recede.server.engine.planners import PLANNERS, documented_settings, planner_class
 from recede.server.engine.registry import task_definition, task_definitions
-from recede.server.engine.settings import SettingsError, documented
+from recede.server.engine.settings import SettingsError
 from recede.server.engine.spec import TaskSpecError
 from recede.server.rpc import client_models, convert
 from recede.v1 import agent_pb2 as pb
@@ -332,6 +332,14 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         return self._server_info
 
     @_rpc
+    def GetModel(self, request, context):
+        agent = self.agent(request.agent_id)
+        with self._lock:
+            key = self._stream_keys.get(request.agent_id, "")
+        return pb.GetModelResponse(mjb=convert.model_bytes(agent.model),
+                                   agent=convert.describe_agent(request.agent_id, agent, key))
+
+    @_rpc
     def ListTasks(self, request, context):
         tasks = []
         for name, definition in task_definitions().items():
@@ -346,7 +354,7 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         return pb.ListPlannersResponse(planners=[
             pb.PlannerInfo(name=cls.name, index=cls.index, settings=[
                 pb.SettingInfo(name=n, default=list(v), doc=doc)
-                for n, v, doc in documented(cls.settings_type, cls.prefix)])
+                for n, v, doc in documented_settings(cls)])
             for cls in PLANNERS.values()])
 
     # -- state, actions, planning ---------------------------------------------------------------

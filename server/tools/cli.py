@@ -100,6 +100,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from recede.server.engine.agent import Agent
     from recede.server.tools.demo import ProgressBar, run_closed_loop
 
+    if args.view is not None:
+        return _demo_view(args)
     if args.server:
         return _demo_remote(args)
     remote_only = [flag for flag, given in (
@@ -123,10 +125,23 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             f"({substeps * agent.model.opt.timestep:g} s)",
             file=sys.stderr,
         )
-        result = run_closed_loop(
-            agent, duration, args.iterations, progress=ProgressBar(label=f"{agent.task.name} ")
-        )
+        with _video(args, agent, duration) as video:
+            result = run_closed_loop(
+                agent, duration, args.iterations, progress=ProgressBar(label=f"{agent.task.name} "),
+                on_step=video,
+            )
+        if video is not None:
+            print(video.summary(), file=sys.stderr)
     return _report(args, result)
+
+
+def _video(args: argparse.Namespace, plant, duration: float) -> contextlib.AbstractContextManager:
+    """``--video``'s recorder for the run (its ``on_step``), or None without ``--video``."""
+    if not args.video:
+        return contextlib.nullcontext()
+    from recede.server.tools.video import DemoVideo
+
+    return DemoVideo(plant, args.video, duration)
 
 
 def _demo_remote(args: argparse.Namespace) -> int:
@@ -168,9 +183,12 @@ def _demo_remote(args: argparse.Namespace) -> int:
                     f"({plant.streams.server})")
         print(f"recede demo: {task.name} on {args.server} ({plant.planner.name}, {mode}) "
               f"for {duration:g} s", file=sys.stderr)
+        video = stack.enter_context(_video(args, plant, duration))  # closed before the plant
         result = run_closed_loop(plant, duration, args.iterations,
-                                 progress=ProgressBar(label=f"{task.name} "))
+                                 progress=ProgressBar(label=f"{task.name} "), on_step=video)
         stack.close()  # the plant and its session, before the report
+        if video is not None:
+            print(video.summary(), file=sys.stderr)
         if zenoh and plant.round_trips:
             trips = np.asarray(plant.round_trips) * 1e3
             print(f"zenoh state-in to action-out: p50 {np.percentile(trips, 50):.2f} ms, "
@@ -309,6 +327,15 @@ def _cmd_bench_tasks(args: argparse.Namespace) -> int:
     return bench(args)
 
 
+def _cmd_bench_planners(args: argparse.Namespace) -> int:
+    from recede.server.tools.bench_planners import main as bench_planners
+
+    if args.iterations < 1:
+        print("recede: --iterations must be >= 1", file=sys.stderr)
+        return EXIT_USAGE
+    return bench_planners(args)
+
+
 def _cmd_bench_live(args: argparse.Namespace) -> int:
     from recede.server.tools.live import main as bench_live
 
@@ -319,6 +346,22 @@ def _cmd_watch(args: argparse.Namespace) -> int:
     from recede.client.watch import watch
 
     return watch(args)
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from recede.client.viewer.command import view
+
+    return view(args, _client_security(args))
+
+
+def _demo_view(args: argparse.Namespace) -> int:
+    """``recede demo TASK --view``: the demo on a private server, shown in a web page."""
+    from recede.client.viewer.command import demo_view
+
+    if args.server or args.zenoh is not None or args.zenoh_config:
+        _usage_error("--view runs the demo on a server of its own; to watch a demo on another "
+                     "server, run 'recede view --server HOST:PORT' beside 'recede demo --server'")
+    return demo_view(args, _demo_remote)
 
 
 def _task_paths(p: argparse.ArgumentParser) -> None:
@@ -361,7 +404,12 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a setting, e.g. --set sampling_trajectories=32 (repeatable)")
     p.add_argument("--json", metavar="FILE", help="also write the summary as JSON")
-    p.add_argument("--plot", metavar="FILE", help="also write a PNG of costs and controls")
+    p.add_argument("--plot", metavar="FILE",
+                   help="also write a PNG of costs, controls and states")
+    p.add_argument("--video", metavar="FILE",
+                   help="also write an mp4 of the run, rendered offscreen (EGL or OSMesa) at 30 "
+                   "frames per simulated second, with the plan's traces (needs "
+                   "pip install 'recede[video]')")
     p.add_argument("--server", metavar="ADDRESS",
                    help="plan on a running 'recede serve' at HOST:PORT; the plant runs locally")
     p.add_argument("--background", action="store_true",
@@ -378,6 +426,10 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--zenoh-config", metavar="FILE",
                    help="with --server: like --zenoh, with a Zenoh JSON5 config (e.g. client "
                    "mode to a router)")
+    p.add_argument("--view", nargs="?", type=int, const=8080, default=None, metavar="PORT",
+                   help="show the run in a web page at http://127.0.0.1:PORT/ (default 8080), "
+                   "in real time: the demo plans on a private 'recede serve' in the background "
+                   "(needs pip install 'recede[view]')")
     _client_security_options(p, "with --server: ")
     p.set_defaults(run=_cmd_demo)
 
@@ -455,7 +507,8 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     """``recede bench``: the benchmarks (``bench tasks``)."""
-    p = sub.add_parser("bench", help="benchmarks ('recede bench tasks --help', 'bench live')",
+    p = sub.add_parser("bench", help="benchmarks ('recede bench tasks --help', 'bench live', "
+                       "'bench planners')",
                        description="Benchmarks of the installed recede.")
     bench = p.add_subparsers(dest="bench", required=True, metavar="WHAT")
     q = bench.add_parser(
@@ -504,6 +557,29 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     lv.add_argument("--json", default="benchmarks/results/live.json",
                     help="JSON results (default benchmarks/results/live.json; '' to skip)")
     lv.set_defaults(run=_cmd_bench_live)
+    pl = bench.add_parser(
+        "planners",
+        help="every planner on the small and medium tasks in closed loop",
+        description="Run each task with each registered planner in closed loop from its home "
+        "keyframe, the planner's own default settings, a fixed number of planner iterations per "
+        "control step, for the task's demo duration; report success, planner iterations per "
+        "second, real-time factor and mean and final cost. Writes a section of BENCHMARKS.md "
+        "and a JSON file. A planner that fails a task is a result, not an error: exits 0.",
+    )
+    pl.add_argument("--tasks", nargs="+", default=[], metavar="NAME_OR_PATH",
+                    help="tasks to run (default: particle cartpole acrobot swimmer quadrotor)")
+    pl.add_argument("--planners", nargs="+", default=[], metavar="NAME",
+                    help="planners to run (default: every registered planner)")
+    pl.add_argument("--duration", type=float, help="sim seconds per run (default: the task's)")
+    pl.add_argument("--iterations", type=int, default=1,
+                    help="planner iterations per control step (default 1)")
+    pl.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    pl.add_argument("--output", default="BENCHMARKS.md",
+                    help="markdown file whose planner section is replaced (default BENCHMARKS.md; "
+                    "'' to skip)")
+    pl.add_argument("--json", default="benchmarks/results/planners.json",
+                    help="JSON results (default benchmarks/results/planners.json; '' to skip)")
+    pl.set_defaults(run=_cmd_bench_planners)
 
 
 def _add_health(sub: argparse._SubParsersAction) -> None:
@@ -553,6 +629,43 @@ def _add_watch(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_cmd_watch)
 
 
+def _add_view(sub: argparse._SubParsersAction) -> None:
+    """``recede view``: a web page that shows and steers a server's agents."""
+    p = sub.add_parser(
+        "view",
+        help="show a server's agents in a web page (scene, plans, plots, controls)",
+        description="Serve a web page (viser) that draws an agent of the server: its model, "
+        "moved by the Zenoh state stream, the plan's traces, cost, action and planner plots, "
+        "and controls (weights, parameters, mode, planner, background planning, reset, mocap "
+        "goals) that call the gRPC API. Agents appear in a selector as they come and go. Binds "
+        "loopback unless --host says otherwise; prints 'recede view: URL' once serving. Runs "
+        "until Ctrl-C or SIGTERM. Needs pip install 'recede[view]'.",
+    )
+    p.add_argument("--server", metavar="HOST:PORT", default="127.0.0.1:50051",
+                   help="the server's gRPC address (default 127.0.0.1:50051)")
+    p.add_argument("--agent", metavar="ID", help="agent to show first (default: the first alive)")
+    p.add_argument("--connect", metavar="ENDPOINT",
+                   help="Zenoh endpoint of the server or a router (default: the server's own "
+                   "listener, from GetServerInfo)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config instead")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address the page binds (default 127.0.0.1; reach it from elsewhere "
+                   "through an SSH tunnel, see the README)")
+    p.add_argument("--port", type=int, default=8080,
+                   help="the page's port (default 8080; the next free one if taken; 0 picks one)")
+    p.add_argument("--fps", type=float, default=60.0,
+                   help="frames per second at most (default 60; states in between are skipped)")
+    _client_security_options(p)
+    z = p.add_argument_group("zenoh security", "For a router with a TLS listener and user/password "
+                             "authentication (see docker/zenoh/secure/); or use --zenoh-config.")
+    z.add_argument("--zenoh-tls-ca", metavar="FILE",
+                   help="trust the CA certificates in FILE (PEM) for a tls/ Zenoh endpoint")
+    z.add_argument("--zenoh-user", metavar="USER", help="Zenoh user name (usrpwd)")
+    z.add_argument("--zenoh-password-file", metavar="FILE",
+                   help="its password, in FILE (default: $RECEDE_ZENOH_PASSWORD, if set)")
+    p.set_defaults(run=_cmd_view)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``recede``."""
     parser = argparse.ArgumentParser(
@@ -562,7 +675,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"recede {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for add in (_add_tasks, _add_demo, _add_serve, _add_bench, _add_health, _add_watch):
+    for add in (_add_tasks, _add_demo, _add_serve, _add_bench, _add_health, _add_watch,
+                _add_view):
         add(sub)
     return parser
 

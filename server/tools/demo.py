@@ -94,6 +94,8 @@ class DemoResult:
         log: the per-control-step record.
         remote: for a plant under a remote agent, what the server planned and the traffic
             (None for a local run).
+        qpos_names: a label for each column of ``log.qpos`` (see :func:`state_names`).
+        qvel_names: a label for each column of ``log.qvel``.
     """
 
     task: str
@@ -116,6 +118,8 @@ class DemoResult:
     success: Success | None
     log: ClosedLoopLog = field(repr=False)
     remote: RemoteSummary | None = None
+    qpos_names: tuple[str, ...] = ()
+    qvel_names: tuple[str, ...] = ()
 
     def to_json(self) -> dict:
         """The summary as plain JSON types (no per-step log)."""
@@ -149,6 +153,7 @@ def run_closed_loop(
     duration: float,
     iterations_per_step: int = 1,
     progress: Callable[[float, float], None] | None = None,
+    on_step: Callable[[], None] | None = None,
 ) -> DemoResult:
     """Runs the agent's task in closed loop from its current state.
 
@@ -159,6 +164,9 @@ def run_closed_loop(
         duration: simulated seconds.
         iterations_per_step: planner iterations per control step.
         progress: called as ``progress(fraction_done, current_cost)`` after each control step.
+        on_step: called with no arguments after each planner step and each physics step (a
+            video's frame clock: :class:`recede.server.tools.video.DemoVideo`); its time
+            counts in the wall time.
 
     Returns:
         The run's summary and log.
@@ -200,8 +208,12 @@ def run_closed_loop(
         agent.planner_step(iterations_per_step)
         planning += _time.perf_counter() - t0
         record()
+        if on_step is not None:  # the first frame then shows the first plan
+            on_step()
         for _ in range(substeps):
             agent.step()
+            if on_step is not None:
+                on_step()
         if progress is not None:
             progress((k + 1) / nsteps, rows["cost"][-1])
     record()
@@ -218,6 +230,7 @@ def run_closed_loop(
     weights = agent.config.weights
     weighted = log.term_values * weights
     sim_time = float(log.time[-1] - log.time[0])
+    qpos_names, qvel_names = state_names(model)
     return DemoResult(
         task=agent.task.name,
         planner=agent.planner.name,
@@ -242,7 +255,35 @@ def run_closed_loop(
         success=agent.task.success(log),
         log=log,
         remote=summary,
+        qpos_names=qpos_names,
+        qvel_names=qvel_names,
     )
+
+
+def state_names(model: mujoco.MjModel) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Labels of the ``qpos`` and ``qvel`` columns: the joint's name, with a suffix per axis.
+
+    A hinge or slide joint's one column is its name; a free joint's are ``name.x``, ``.y``,
+    ``.z``, then ``.qw`` .. ``.qz`` (positions) or ``.wx`` .. ``.wz`` (velocities); a ball
+    joint's the quaternion or angular-velocity ones. Unnamed joints are ``joint<id>``.
+    """
+    free, ball = mujoco.mjtJoint.mjJNT_FREE, mujoco.mjtJoint.mjJNT_BALL
+    qpos: list[str] = []
+    qvel: list[str] = []
+    for j in range(model.njnt):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"joint{j}"
+        kind = model.jnt_type[j]
+        rotation_pos, rotation_vel = ("qw", "qx", "qy", "qz"), ("wx", "wy", "wz")
+        if kind == free:
+            qpos += [f"{name}.{a}" for a in ("x", "y", "z", *rotation_pos)]
+            qvel += [f"{name}.{a}" for a in ("x", "y", "z", *rotation_vel)]
+        elif kind == ball:
+            qpos += [f"{name}.{a}" for a in rotation_pos]
+            qvel += [f"{name}.{a}" for a in rotation_vel]
+        else:
+            qpos.append(name)
+            qvel.append(name)
+    return tuple(qpos), tuple(qvel)
 
 
 def _remote_summary(plant, wall: float, nsteps: int, substeps: int, iterations_before: int,
@@ -348,8 +389,28 @@ def format_report(result: DemoResult) -> str:
     return "\n".join(lines)
 
 
+# Beyond this many columns a state panel has no legend (a humanoid's 28 would hide the lines).
+_STATE_LEGEND_MAX = 10
+
+
 def plot(result: DemoResult, path: str) -> None:
-    """Writes a PNG of the weighted cost terms and the controls over time.
+    """Writes a PNG of :func:`plot_figure`: cost terms, controls and states over time.
+
+    Raises:
+        RuntimeError: matplotlib is not installed (``pip install 'recede[plot]'``).
+    """
+    fig = plot_figure(result)  # first: it raises the install hint when matplotlib is missing
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_figure(result: DemoResult):  # -> matplotlib.figure.Figure (imported lazily)
+    """The run's figure: weighted cost terms, controls, positions and velocities over time.
+
+    One panel each, sharing the time axis; the state panels plot every ``qpos`` and ``qvel``
+    column, labelled by :func:`state_names`.
 
     Raises:
         RuntimeError: matplotlib is not installed (``pip install 'recede[plot]'``).
@@ -362,7 +423,7 @@ def plot(result: DemoResult, path: str) -> None:
     except ImportError:
         raise RuntimeError("--plot needs matplotlib: pip install 'recede[plot]'") from None
     log = result.log
-    fig, (ax_cost, ax_ctrl) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
+    fig, (ax_cost, ax_ctrl, ax_qpos, ax_qvel) = plt.subplots(4, 1, sharex=True, figsize=(8, 11))
     weighted = log.term_values * result.weights
     for i, name in enumerate(result.term_names):
         ax_cost.plot(log.time, weighted[:, i], label=name)
@@ -374,8 +435,18 @@ def plot(result: DemoResult, path: str) -> None:
     for j, name in enumerate(result.actuator_names):
         ax_ctrl.plot(log.time, log.ctrl[:, j], label=name)
     ax_ctrl.set_ylabel("control")
-    ax_ctrl.set_xlabel("time (s)")
     ax_ctrl.legend(loc="upper right", fontsize="small")
+    for ax, key, names, label in ((ax_qpos, "qpos", result.qpos_names, "position"),
+                                  (ax_qvel, "qvel", result.qvel_names, "velocity")):
+        values = getattr(log, key)
+        # A result built without the model's names (older callers) still gets every column.
+        names = names or tuple(f"{key}[{i}]" for i in range(values.shape[1]))
+        label = f"{label} ({key})"
+        for i, name in enumerate(names):
+            ax.plot(log.time, values[:, i], label=name)
+        ax.set_ylabel(label)
+        if len(names) <= _STATE_LEGEND_MAX:
+            ax.legend(loc="upper right", fontsize="small")
+    ax_qvel.set_xlabel("time (s)")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig

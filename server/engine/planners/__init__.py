@@ -29,7 +29,7 @@ Rules, checked for every plugin against the built-ins and the plugins before it:
     sampling, 5 cross entropy, 6 sample gradient. Only recede's implementation of that planner
     takes its index, so a task file's ``agent_planner`` means here what it means in MJPC.
   - 7-99 are recede's own built-in planners that MJPC lacks, fixed in order of arrival and never
-    reused: 7 is MPPI's (to come).
+    reused: 7 is MPPI's.
   - Plugins have no index by default (``index = NO_INDEX``): they are chosen by name
     (``--planner``, ``SetPlanner``, ``Agent(planner=...)``). A plugin that ``agent_planner``
     should select declares an index of 100 or more; the registry refuses a plugin index below 100
@@ -57,10 +57,22 @@ from recede.server.engine.planners.base import (
     SamplingBasedPlanner,
     Trajectory,
 )
+from recede.server.engine.planners.cross_entropy import CrossEntropyPlanner, CrossEntropySettings
 from recede.server.engine.planners.gradient import GradientPlanner, GradientSettings
 from recede.server.engine.planners.ilqg import ILQGPlanner, ILQGSettings
+from recede.server.engine.planners.ilqs import ILQSPlanner, ILQSSettings
+from recede.server.engine.planners.mppi import MPPIPlanner, MPPISettings
+from recede.server.engine.planners.robust import ROBUST_PREFIX, RobustSettings
+from recede.server.engine.planners.robust_sampling import (
+    RobustSamplingPlanner,
+    RobustSamplingSettings,
+)
+from recede.server.engine.planners.sample_gradient import (
+    SampleGradientPlanner,
+    SampleGradientSettings,
+)
 from recede.server.engine.planners.sampling import SamplingPlanner, SamplingSettings
-from recede.server.engine.settings import documented, parse_settings
+from recede.server.engine.settings import documented, parse_settings, to_numerics
 
 log = logging.getLogger("recede.server")
 
@@ -73,6 +85,11 @@ BUILTIN_PLANNERS: dict[str, type[Planner]] = {
     SamplingPlanner.name: SamplingPlanner,
     GradientPlanner.name: GradientPlanner,
     ILQGPlanner.name: ILQGPlanner,
+    ILQSPlanner.name: ILQSPlanner,
+    RobustSamplingPlanner.name: RobustSamplingPlanner,
+    CrossEntropyPlanner.name: CrossEntropyPlanner,
+    SampleGradientPlanner.name: SampleGradientPlanner,
+    MPPIPlanner.name: MPPIPlanner,
 }
 
 # MJPC's planner list, then recede's own to come: an index that we do not offer yet is named.
@@ -117,6 +134,11 @@ def _check_plugin(target: Any, taken: Mapping[str, type[Planner]]) -> type[Plann
     except Exception as e:
         raise ValueError(f"{cls.__qualname__}.settings_type: defaults or docs missing "
                          f"({type(e).__name__}: {e})") from None
+    known = {other.prefix for other in taken.values()}
+    for shared in getattr(cls, "shared_prefixes", ()):
+        if shared not in known or shared == prefix:
+            raise ValueError(f"shared settings prefix {shared!r} is no other registered "
+                             "planner's")
     index = cls.index
     if isinstance(index, bool) or not isinstance(index, int) or (
             index != NO_INDEX and index < PLUGIN_INDEX_START):
@@ -204,11 +226,51 @@ def planner_class(which: str | int) -> type[Planner]:
 def planner_settings(
     cls: type[Planner], *sources: Mapping[str, Sequence[float]]
 ) -> Any:
-    """A planner's settings: its defaults, overridden by each source of full-name numerics."""
+    """A planner's settings: its defaults, overridden by each source of full-name numerics.
+
+    A planner with ``shared_prefixes`` gets the settings of those planners too (parsed from the
+    same sources), passed to its settings type by prefix.
+    """
     settings = cls.settings_type()
     for source in sources:
         settings = parse_settings(cls.settings_type, cls.prefix, source, base=settings)
+    if cls.shared_prefixes:  # the other planners' settings, parsed from the same sources
+        owners = {other.prefix: other for other in PLANNERS.values()}
+        own = {f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)}
+        settings = cls.settings_type(**own, **{
+            prefix: planner_settings(owners[prefix], *sources) for prefix in cls.shared_prefixes})
     return settings
+
+
+def reads_robust(cls: type[Planner]) -> bool:
+    """Whether a planner reads the template's ``robust_*`` settings (robust planning).
+
+    Every sampling-based planner does, except one that owns the prefix (robust sampling).
+    """
+    return issubclass(cls, SamplingBasedPlanner) and ROBUST_PREFIX not in (
+        cls.prefix, *cls.shared_prefixes)
+
+
+def settings_numerics(cls: type[Planner], settings: Any,
+                      robust: RobustSettings | None = None) -> dict[str, tuple[float, ...]]:
+    """A planner's settings by full numeric name, shared and robust-planning ones included."""
+    out = to_numerics(settings, cls.prefix)
+    for prefix in cls.shared_prefixes:
+        out.update(to_numerics(getattr(settings, prefix), prefix))
+    if robust is not None and reads_robust(cls):
+        out.update(to_numerics(robust, ROBUST_PREFIX))
+    return out
+
+
+def documented_settings(cls: type[Planner]) -> list[tuple[str, tuple[float, ...], str]]:
+    """``(full name, defaults, doc)`` of every setting a planner reads, shared ones included."""
+    owners = {other.prefix: other for other in PLANNERS.values()}
+    out = documented(cls.settings_type, cls.prefix)
+    for prefix in cls.shared_prefixes:
+        out += documented(owners[prefix].settings_type, prefix)
+    if reads_robust(cls):
+        out += documented(RobustSettings, ROBUST_PREFIX)
+    return out
 
 
 __all__ = [
@@ -217,19 +279,33 @@ __all__ = [
     "NO_INDEX",
     "PLANNERS",
     "PLUGIN_INDEX_START",
+    "documented_settings",
+    "reads_robust",
+    "settings_numerics",
+    "CrossEntropyPlanner",
+    "CrossEntropySettings",
     "GradientPlanner",
     "GradientSettings",
     "ILQGPlanner",
     "ILQGSettings",
+    "ILQSPlanner",
+    "ILQSSettings",
     "IterationStats",
+    "MPPIPlanner",
+    "MPPISettings",
     "Planner",
     "PlanningProblem",
     "Policy",
+    "RobustSamplingPlanner",
+    "RobustSamplingSettings",
+    "RobustSettings",
+    "SampleGradientPlanner",
+    "SampleGradientSettings",
     "SamplingBasedPlanner",
     "SamplingPlanner",
     "SamplingSettings",
     "Trajectory",
     "planner_class",
-    "settings_by_prefix",
     "planner_settings",
+    "settings_by_prefix",
 ]

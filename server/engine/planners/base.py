@@ -31,7 +31,8 @@ import mujoco
 import numpy as np
 
 from recede.server.engine.cost import evaluate
-from recede.server.engine.spline import KnotSchedule, SplinePolicy
+from recede.server.engine.planners.robust import RandomisedModels, RobustSettings, risk_scores
+from recede.server.engine.spline import KnotSchedule, SplinePolicy, interpolation_matrix
 
 if TYPE_CHECKING:
     from recede.server.engine.cost import Evaluation
@@ -57,6 +58,8 @@ class PlanningProblem:
         horizon_steps: knots ``T`` per trajectory.
         ctrl_lower: ``(nu,)`` lower action bounds.
         ctrl_upper: ``(nu,)`` upper action bounds.
+        robust: the ``robust_*`` settings (what is uncertain, how candidates are scored on
+            randomised copies); read by the sampling-based planners, off by default.
     """
 
     task: Task
@@ -65,6 +68,7 @@ class PlanningProblem:
     horizon_steps: int
     ctrl_lower: np.ndarray
     ctrl_upper: np.ndarray
+    robust: RobustSettings = field(default_factory=RobustSettings)
 
     @property
     def timestep(self) -> float:
@@ -156,6 +160,18 @@ def trace_columns(traces: Sequence[TraceSensor]) -> list[int]:
     return [tr.adr + k for tr in traces for k in range(3)]
 
 
+def stack_rollouts(first: Rollout, second: Rollout) -> Rollout:
+    """Two batches from the same start as one ``(B1 + B2, T)`` batch (copies)."""
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(first, name), getattr(second, name)])
+
+    return type(first)(
+        time=cat("time"), qpos=cat("qpos"), qvel=cat("qvel"), act=cat("act"), ctrl=cat("ctrl"),
+        sensordata=cat("sensordata"), mocap_pos=first.mocap_pos[0, 0].copy(),
+        mocap_quat=first.mocap_quat[0, 0].copy(), userdata=first.userdata[0, 0].copy(),
+        sensor_slices=first._sensor_slices)
+
+
 def trajectory_of(
     rollout: Rollout, b: int, evaluation: Evaluation, traces: Sequence[TraceSensor]
 ) -> Trajectory:
@@ -181,6 +197,10 @@ class Planner(abc.ABC):
         index: MJPC's ``agent_planner`` index, or :data:`NO_INDEX` (chosen by name only); the
             rule for who takes which index is in :mod:`recede.server.engine.planners`.
         prefix: settings prefix in MJCF numerics.
+        shared_prefixes: the prefixes of other planners whose settings this planner reads too,
+            as MJPC's planners share them (iLQS reads ``sampling_*`` and ``ilqg_*``). Its
+            ``settings_type`` then takes each one's settings as a keyword argument named by the
+            prefix, and overrides under these prefixes are accepted.
         settings_type: the frozen settings dataclass.
         stochastic: whether iterations draw random numbers (from the seeded ``rng``).
         differentiable: whether planning needs a differentiable model (``agent_differentiable``
@@ -192,6 +212,7 @@ class Planner(abc.ABC):
     name: ClassVar[str]
     index: ClassVar[int] = NO_INDEX
     prefix: ClassVar[str]
+    shared_prefixes: ClassVar[tuple[str, ...]] = ()
     settings_type: ClassVar[type]
 
     def __init__(self, problem: PlanningProblem, settings: Any, rng: np.random.Generator):
@@ -200,12 +221,16 @@ class Planner(abc.ABC):
         self.rng = rng
 
     @classmethod
-    def candidates(cls, settings: Any) -> int:
+    def candidates(cls, settings: Any, robust: RobustSettings | None = None) -> int:
         """Rollouts over the whole horizon that one iteration simulates, at most.
 
         It bounds an iteration's work (``limits.MAX_ROLLOUT_STEPS``). By default the settings'
         ``trajectories`` or ``num_rollouts`` (one rollout if neither); a planner that simulates
         more says so here.
+
+        Args:
+            settings: the planner's settings.
+            robust: the problem's ``robust_*`` settings (read by the sampling-based planners).
         """
         for name in ("trajectories", "num_rollouts"):
             if hasattr(settings, name):
@@ -307,19 +332,27 @@ class SamplingBasedPlanner(Planner):
     (:meth:`draw_candidates`) and, unless the best candidate simply wins, how the new nominal is
     formed from the scored candidates (:meth:`update_nominal`). One iteration:
 
-    1. **Nominal**: the published plan resampled onto ``S`` fresh spline nodes from the start time.
+    1. **Nominal**: :meth:`nominal`, by default the published plan resampled onto ``S`` fresh
+       spline nodes from the start time.
     2. **Candidates**: ``draw_candidates(rng, nominal)``, clamped to the control range. The base
        makes candidate 0 the nominal itself, so under a fixed cost and state the plan never gets
        worse, and ``nominal_return`` is the resampled plan's return.
     3. **Rollouts** of all candidates in one batch, scored by the task. A failed rollout returns
        ``inf``: diverged, a non-finite cost, or non-finite controls (MuJoCo stops the rollout).
     4. **Update**: ``update_nominal(candidates, returns)`` gives the new node values and the
-       candidate whose rollout stands for them (by default the best candidate, itself).
+       candidate whose rollout stands for them (by default the best candidate, itself), or
+       ``None`` for a plan that is none of the candidates (an elite or weighted mean; such a
+       planner sets :attr:`averages`).
     5. **Publish** only if that candidate did not fail and the new values are finite. Otherwise
        the plan is kept (every candidate failed, say) and reported as the nominal, candidate 0.
+       A new plan (``None``) is rolled out once more on its own: it is published with that
+       rollout unless it failed or is worse than the nominal, and then the best candidate is
+       published instead. So at a fixed state and cost no planner's plan gets worse.
 
-    Statistics: ``rollouts`` counts the candidates, ``winner`` is the reported candidate,
-    ``best_return`` its return, and the phase ``"rollout"`` is the batch's physics.
+    Statistics: ``rollouts`` counts the candidates (and a new plan's rollout), ``winner`` is the
+    reported candidate (``K``, one past the candidates, for a new plan's own rollout, which
+    :meth:`candidate_traces` then lists last), ``best_return`` its return, and the phases are
+    ``"rollout"``, the batch's physics, and for a new plan ``"plan_rollout"``.
 
     The settings must have the fields ``spline_points`` (``S``) and ``representation`` (0 zero,
     1 linear, 2 cubic). Random numbers come only from the ``rng`` passed to
@@ -329,9 +362,15 @@ class SamplingBasedPlanner(Planner):
     """
 
     stochastic = True
+    #: Whether :meth:`update_nominal` forms plans that are none of the candidates (returns the
+    #: index ``None``): each iteration then rolls the new plan out once more.
+    averages: ClassVar[bool] = False
 
     def __init__(self, problem: PlanningProblem, settings: Any, rng: np.random.Generator):
         super().__init__(problem, settings, rng)
+        self._robust = self.robustness(settings, problem.robust)
+        self._copies = (RandomisedModels(problem.model, self._robust) if self._robust.enabled
+                        else None)
         self._knots = KnotSchedule(problem.duration, problem.horizon_steps, problem.timestep,
                                    settings.spline_points, settings.representation,
                                    problem.ctrl_lower, problem.ctrl_upper)
@@ -350,7 +389,77 @@ class SamplingBasedPlanner(Planner):
             replaces row 0 with the nominal.
         """
 
-    def update_nominal(self, candidates: np.ndarray, returns: np.ndarray) -> tuple[np.ndarray, int]:
+    @classmethod
+    def candidates(cls, settings: Any, robust: RobustSettings | None = None) -> int:
+        """The settings' ``trajectories``, plus a new plan's own rollout if it :attr:`averages`.
+
+        In robust mode every one of them runs on each of the ``K`` copies.
+        """
+        n = super().candidates(settings) + int(cls.averages)
+        robust = cls.robustness(settings, robust)
+        return n * robust.repetitions if robust.enabled else n
+
+    @classmethod
+    def robustness(cls, settings: Any, robust: RobustSettings | None) -> RobustSettings:
+        """The ``robust_*`` settings this planner plans with: by default the problem's.
+
+        Args:
+            settings: the planner's settings.
+            robust: the problem's ``robust_*`` settings (None: off).
+        """
+        return robust if robust is not None else RobustSettings()
+
+    def _score(
+        self, start: State, config: CostConfig, offsets: np.ndarray, values: np.ndarray
+    ) -> tuple[Rollout, Evaluation, np.ndarray, np.ndarray, int, int]:
+        """Rolls candidates out and scores them: on the model, or in robust mode on the copies.
+
+        Args:
+            start: the start state.
+            config: the cost snapshot.
+            offsets: ``(S,)`` node times relative to the start time.
+            values: ``(B, S, nu)`` node values.
+
+        Returns:
+            ``(rollout, evaluation, scores, rows, rollouts, failed)``: the batch (``B``
+            rollouts, or ``B K`` candidate-major in robust mode) and its evaluation, ``(B,)``
+            scores (the returns, or their risk aggregates), ``(B,)`` the row of the batch that
+            stands for each candidate (in robust mode the copy whose return is nearest the
+            score), and the numbers of rollouts run and failed.
+        """
+        p = self.problem
+        actions = self.knot_actions(offsets, values)
+        copies = self._copies
+        if copies is None:
+            rollout, failed = p.engine.rollout(start, actions)
+        else:
+            B, K = len(values), len(copies.copies)
+            models, xfrc = copies.batch(B)
+            rollout, failed = p.engine.rollout(start, np.repeat(actions, K, axis=0), models, xfrc)
+        ev = evaluate(p.task.spec.terms, config.weights, config.risk,
+                      p.task.residuals(rollout, config.params), failed)
+        if copies is None:
+            return rollout, ev, ev.returns, np.arange(len(values)), len(values), int(
+                ev.failed.sum())
+        returns = ev.returns.reshape(B, K)
+        r = self._robust
+        scores = risk_scores(returns, r.risk, r.alpha)
+        with np.errstate(invalid="ignore"):
+            gap = np.where(np.isfinite(scores)[:, None], np.abs(returns - scores[:, None]),
+                           np.where(np.isinf(returns), 0.0, np.inf))
+        rows = np.arange(B) * K + np.argmin(gap, axis=1)
+        return rollout, ev, scores, rows, B * K, int(ev.failed.sum())
+
+    def _draw_copies(self) -> None:
+        """Draws the randomised copies on the schedule (first iteration, then every redraw)."""
+        copies, r = self._copies, self._robust
+        if copies is not None and (copies.draws == 0 or (
+                r.redraw > 0 and self._iteration % r.redraw == 0 and self._iteration > 0)):
+            copies.draw(self.rng, self.problem.horizon_steps)
+
+    def update_nominal(
+        self, candidates: np.ndarray, returns: np.ndarray
+    ) -> tuple[np.ndarray, int | None]:
         """Forms the new plan from the scored candidates; by default the best candidate wins.
 
         Args:
@@ -361,7 +470,8 @@ class SamplingBasedPlanner(Planner):
             ``(S, nu)`` node values of the new plan (the base clamps them), and the index of the
             candidate whose rollout is published as the plan's trajectory and whose return is
             reported as ``best_return``. A planner whose new plan is none of the candidates (an
-            elite or weighted mean) names the candidate that stands for it.
+            elite or weighted mean) names the candidate that stands for it, or returns ``None``
+            to have the base roll the plan out on its own (see the class docstring).
         """
         winner = int(np.argmin(returns))
         return candidates[winner], winner
@@ -371,6 +481,41 @@ class SamplingBasedPlanner(Planner):
         p = self.problem
         self._restart(SplinePolicy.initial(initial_action, self.settings.representation,
                                            p.ctrl_lower, p.ctrl_upper))
+        if self._copies is not None:
+            self._copies.draws = 0  # drawn again at the next iteration
+
+    def nominal(self, time: float) -> tuple[np.ndarray, np.ndarray]:
+        """This iteration's nominal plan: the published plan resampled onto fresh nodes.
+
+        A planner that keeps its nodes (predictive sampling's sliding plan) overrides this.
+
+        Args:
+            time: the start time (s).
+
+        Returns:
+            ``(S,)`` strictly increasing node times relative to ``time`` (s), and ``(S, nu)``
+            node values within the control range.
+        """
+        offsets = self._knots.node_offsets
+        return offsets, self._policy.actions(time + offsets)
+
+    def knot_actions(self, offsets: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """``(K, T, nu)`` clamped knot actions of ``(K, S, nu)`` node values.
+
+        Args:
+            offsets: ``(S,)`` node times relative to the start time, from :meth:`nominal`: the
+                fresh nodes use the interpolation matrix built once, others get theirs here.
+            values: ``(K, S, nu)`` node values.
+        """
+        if offsets is self._knots.node_offsets:
+            return self._knots.actions(values)
+        p = self.problem
+        matrix = interpolation_matrix(offsets, np.arange(p.horizon_steps - 1) * p.timestep,
+                                      self._knots.kind)  # (T-1, S)
+        out = np.empty((values.shape[0], p.horizon_steps, values.shape[2]))
+        out[:, :-1] = np.clip(np.matmul(matrix, values), p.ctrl_lower, p.ctrl_upper)
+        out[:, -1] = out[:, -2]
+        return out
 
     def sample_candidates(self, nominal: np.ndarray) -> np.ndarray:
         """Draws the candidates around a nominal plan, as an iteration does.
@@ -398,22 +543,45 @@ class SamplingBasedPlanner(Planner):
         t_begin = time.perf_counter()
         p = self.problem
         lo, hi = p.ctrl_lower, p.ctrl_upper
-        nodes = start.time + self._knots.node_offsets
-        values = self.sample_candidates(self._policy.actions(nodes))
+        self._draw_copies()
+        offsets, nominal_values = self.nominal(start.time)
+        nodes = start.time + offsets
+        values = self.sample_candidates(nominal_values)
 
         t_roll = time.perf_counter()
-        rollout, failed = p.engine.rollout(start, self._knots.actions(values))
+        rollout, ev, returns, rows, rollouts, failures = self._score(start, config, offsets,
+                                                                     values)
         rollout_seconds = time.perf_counter() - t_roll
-        ev = evaluate(p.task.spec.terms, config.weights, config.risk,
-                      p.task.residuals(rollout, config.params), failed)
+        phases = {"rollout": rollout_seconds}
+        nominal = float(returns[0])
 
-        plan, winner = self.update_nominal(values, ev.returns)
-        winner, plan = int(winner), np.clip(plan, lo, hi)
-        if ev.failed[winner] or not np.isfinite(plan).all():
+        plan, winner = self.update_nominal(values, returns)
+        plan = np.clip(plan, lo, hi)
+        best_index = int(np.argmin(returns))
+        if winner is None and len(values) == 1:
+            winner = 0  # the plan of one candidate is the nominal: nothing new to roll out
+        if winner is None and np.isfinite(plan).all():
+            # A new plan: its own rollout decides, and it must not be worse than the nominal.
+            t_plan = time.perf_counter()
+            own, own_ev, own_returns, own_rows, own_ran, own_failed = self._score(
+                start, config, offsets, plan[None])
+            phases["plan_rollout"] = time.perf_counter() - t_plan
+            rollout_seconds += phases["plan_rollout"]
+            rollouts, failures = rollouts + own_ran, failures + own_failed
+            if np.isfinite(own_returns[0]) and own_returns[0] <= nominal:
+                self._publish(SplinePolicy(nodes, plan, self.settings.representation, lo, hi),
+                              trajectory_of(own, int(own_rows[0]), own_ev, p.task.spec.traces),
+                              stack_rollouts(rollout, own))
+                return self._stats(t_begin, float(own_returns[0]), nominal, len(values),
+                                   failures, rollouts, rollout_seconds, phases)
+        if winner is None:  # the new plan failed, is worse, or is not finite: the best candidate
+            winner, plan = best_index, values[best_index]
+        winner = int(winner)
+        if not np.isfinite(returns[winner]) or not np.isfinite(plan).all():
             winner = 0  # the plan is kept: reported as the nominal (every candidate failed, say)
         else:  # not failed: a finite return, and so a finite trajectory
             self._publish(SplinePolicy(nodes, plan, self.settings.representation, lo, hi),
-                          trajectory_of(rollout, winner, ev, p.task.spec.traces), rollout)
-        return self._stats(t_begin, float(ev.returns[winner]), float(ev.returns[0]), winner,
-                           int(ev.failed.sum()), len(values), rollout_seconds,
-                           {"rollout": rollout_seconds})
+                          trajectory_of(rollout, int(rows[winner]), ev, p.task.spec.traces),
+                          rollout)
+        return self._stats(t_begin, float(returns[winner]), nominal, winner, failures,
+                           rollouts, rollout_seconds, phases)
