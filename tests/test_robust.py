@@ -118,16 +118,37 @@ def test_robust_settings_are_listed_for_every_sampling_planner():
         assert ("robust_mass" in names) == (reads_robust(cls) or name == "robust_sampling"), name
 
 
-def _weak_motor_run(seed: int, settings: dict) -> tuple[float, float]:
-    """Cartpole whose plant motor has half the modelled gain, in closed loop: mean, final cost."""
+def _mismatched_run(seed: int, settings: dict, gain: float = 1.0,
+                    cart_mass: float = 1.0) -> tuple[float, float]:
+    """Cartpole whose plant differs from the planning model, in closed loop: mean, final cost."""
     from recede.server.engine.agent import Agent
     from recede.server.tools.demo import run_closed_loop
 
     with Agent("cartpole", seed=seed, settings=settings) as agent:
-        agent.model.actuator_gainprm[:, 0] *= 0.5  # the plant only: planning copied the model
+        # The plant only: the planning model was copied when the agent was built.
+        agent.model.actuator_gainprm[:, 0] *= gain
+        agent.model.body_mass[1] *= cart_mass
+        agent.model.body_inertia[1] *= cart_mass
         agent.reset()
         result = run_closed_loop(agent, 6.0, 1)
     return result.mean_cost, result.final_cost
+
+
+def _weak_motor_run(seed: int, settings: dict) -> tuple[float, float]:
+    return _mismatched_run(seed, settings, gain=0.5)
+
+
+@pytest.mark.slow
+def test_robust_plans_handle_a_heavier_cart_better_than_nominal_ones():
+    # A randomised-mass cartpole: the plant's cart is 3 times as heavy as modelled. Nominal
+    # sampling swings the pole up but cannot hold it at the goal; planning over copies with
+    # masses scaled in [2, 4] (K = 4) settles it. Measured (seeds 0-2, 6 s): nominal mean cost
+    # 14.73, final 1.51-3.04; robust mean 13.99, final 0.02-0.16.
+    nominal = [_mismatched_run(seed, {}, cart_mass=3.0) for seed in (0, 1)]
+    robust = [_mismatched_run(seed, {"robust_repetitions": 4, "robust_mass": [2.0, 4.0]},
+                              cart_mass=3.0) for seed in (0, 1)]
+    assert np.mean([m for m, _ in robust]) < np.mean([m for m, _ in nominal])
+    assert max(f for _, f in robust) < 0.5 < 1.0 < min(f for _, f in nominal)
 
 
 @pytest.mark.slow
