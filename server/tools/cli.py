@@ -521,15 +521,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     )
     q.add_argument("--tasks", nargs="+", default=[], metavar="NAME_OR_PATH",
                    help="tasks to run (default: all); a path loads the user's tasks from it")
-    q.add_argument("--duration", type=float, help="sim seconds per task (default: the task's)")
-    q.add_argument("--iterations", type=int, default=1,
-                   help="planner iterations per control step (default 1)")
-    q.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    q.add_argument("--output", default="BENCHMARKS.md",
-                   help="markdown file whose task section is replaced (default BENCHMARKS.md; "
-                   "'' to skip)")
-    q.add_argument("--json", default="benchmarks/results/tasks.json",
-                   help="JSON results (default benchmarks/results/tasks.json; '' to skip)")
+    _closed_loop_bench_options(q, "task", "benchmarks/results/tasks.json")
     q.set_defaults(run=_cmd_bench_tasks)
     lv = bench.add_parser(
         "live",
@@ -570,16 +562,21 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                     help="tasks to run (default: particle cartpole acrobot swimmer quadrotor)")
     pl.add_argument("--planners", nargs="+", default=[], metavar="NAME",
                     help="planners to run (default: every registered planner)")
-    pl.add_argument("--duration", type=float, help="sim seconds per run (default: the task's)")
-    pl.add_argument("--iterations", type=int, default=1,
-                    help="planner iterations per control step (default 1)")
-    pl.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    pl.add_argument("--output", default="BENCHMARKS.md",
-                    help="markdown file whose planner section is replaced (default BENCHMARKS.md; "
-                    "'' to skip)")
-    pl.add_argument("--json", default="benchmarks/results/planners.json",
-                    help="JSON results (default benchmarks/results/planners.json; '' to skip)")
+    _closed_loop_bench_options(pl, "planner", "benchmarks/results/planners.json")
     pl.set_defaults(run=_cmd_bench_planners)
+
+
+def _closed_loop_bench_options(p: argparse.ArgumentParser, section: str, results: str) -> None:
+    """The options the closed-loop benches share: budget, seed, and where results go."""
+    p.add_argument("--duration", type=float, help="sim seconds per run (default: the task's)")
+    p.add_argument("--iterations", type=int, default=1,
+                   help="planner iterations per control step (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--output", default="BENCHMARKS.md",
+                   help=f"markdown file whose {section} section is replaced (default "
+                   "BENCHMARKS.md; '' to skip)")
+    p.add_argument("--json", default=results,
+                   help=f"JSON results (default {results}; '' to skip)")
 
 
 def _add_health(sub: argparse._SubParsersAction) -> None:
