@@ -266,7 +266,10 @@ def serve(host: str, port: int, workers: int, max_agents: int, zenoh_config=None
         print(f"recede security: {', '.join(said)}", flush=True)
     shown = f"[{host}]" if ":" in host else host
     print(f"recede listening on {shown}:{server.port}", flush=True)
-    stop.wait()
+    # Timed waits: a signal the kernel hands to another thread (gRPC's, the planners') only
+    # runs its Python handler when the main thread next runs, so the main thread must wake.
+    while not stop.wait(0.2):
+        pass
     print("recede: shutting down", file=sys.stderr, flush=True)
     # Whatever runs (a handler inside a long iteration, a stuck client), the process ends
     # within SHUTDOWN_SECONDS of the signal: past it, exit without waiting for threads.
