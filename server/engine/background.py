@@ -105,7 +105,8 @@ class PlanningScheduler:
 
     def __init__(self, reserve_cpus: int = BACKGROUND_RESERVED_CPUS, threads: int | None = None):
         self.reserve_cpus = reserve_cpus
-        self.cpus = max(1, available_cpus() - reserve_cpus)
+        self._machine = available_cpus()  # read once: not a system call per iteration
+        self.cpus = max(1, self._machine - reserve_cpus)
         self.threads = self.cpus if threads is None else max(1, threads)
         self._cond = threading.Condition()
         self._ready: collections.deque[BackgroundPlanner] = collections.deque()
@@ -153,7 +154,7 @@ class PlanningScheduler:
                 job._running = me
                 share = max(1, self.cpus // max(1, min(len(self._jobs), self.threads)))
             try:
-                job._step(max(0, available_cpus() - share))
+                job._step(max(0, self._machine - share))
                 failure = None
             except BaseException as e:  # the server keeps running; the agent stops planning
                 log.exception("background planning stopped: an iteration failed")

@@ -65,8 +65,6 @@ def _normalise_settings(
     return out
 
 
-ROBUST = ROBUST_PREFIX
-
 
 def _robust_settings(
     task_numerics: Mapping[str, tuple[float, ...]], overrides: Mapping[str, tuple[float, ...]]
@@ -80,16 +78,16 @@ def _robust_settings(
         InvalidArgumentError: an override of a setting this planner does not read, or a bad one.
         OutOfRangeError: a value out of range.
     """
-    names = {f"{ROBUST}_{f.name}" for f in dataclasses.fields(RobustSettings)}
+    names = {f"{ROBUST_PREFIX}_{f.name}" for f in dataclasses.fields(RobustSettings)}
     for name in overrides:
-        if name.startswith(ROBUST + "_") and name not in names:
+        if name.startswith(ROBUST_PREFIX + "_") and name not in names:
             raise InvalidArgumentError(
                 f"setting '{name}' is robust sampling's only; sampling-based planners read "
                 f"{', '.join(sorted(names))}")
     try:
-        robust = parse_settings(RobustSettings, ROBUST,
+        robust = parse_settings(RobustSettings, ROBUST_PREFIX,
                                 {k: v for k, v in task_numerics.items() if k in names})
-        return parse_settings(RobustSettings, ROBUST, overrides, base=robust)
+        return parse_settings(RobustSettings, ROBUST_PREFIX, overrides, base=robust)
     except SettingsRangeError as e:
         raise OutOfRangeError(str(e)) from None
     except SettingsError as e:
@@ -141,14 +139,14 @@ def build_planning(
         robust = _robust_settings(spec.planner_numerics, overrides)
     # Another planner's setting would be silently ignored: say so instead. A planner may read
     # other planners' settings too (its shared_prefixes: iLQS reads sampling_* and ilqg_*).
-    accepted = (cls.prefix, *cls.shared_prefixes, *((ROBUST,) if reads else ()))
+    accepted = (cls.prefix, *cls.shared_prefixes, *((ROBUST_PREFIX,) if reads else ()))
     for name in overrides:
         other = next((p for p in settings_by_prefix() if name.startswith(p + "_")), None)
         if other is not None and other not in accepted:
-            reads = ", ".join(f"'{p}_*'" for p in accepted)
+            listed = ", ".join(f"'{p}_*'" for p in accepted)
             raise InvalidArgumentError(
                 f"setting '{name}' belongs to the '{other}_*' settings, but the planner is "
-                f"'{cls.name}' (settings {reads})")
+                f"'{cls.name}' (settings {listed})")
     candidates = (cls.candidates(planner_config, robust) if reads
                   else cls.candidates(planner_config))
     work = candidates * agent_settings.horizon_steps
