@@ -21,8 +21,9 @@ ROOT = Path(__file__).resolve().parent.parent
 # Subpackage folder -> the recede packages its modules may import (besides itself).
 ALLOWED = {
     "proto/recede/protocol": {"recede.v1"},
+    # recede.server._deprecated: for the deprecated alias recede.server.engine.quat only.
     "server/engine": {"recede.protocol.state", "recede.protocol.policy", "recede.protocol.quat",
-                      "recede.tasks"},
+                      "recede.tasks", "recede.server._deprecated"},
     "server/rpc": {"recede.v1", "recede.protocol", "recede.server.engine"},
     "server/streaming": {"recede.v1", "recede.protocol", "recede.server.engine"},
     "server/tools": {"recede.v1", "recede.protocol", "recede.server", "recede.client"},

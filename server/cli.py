@@ -1,0 +1,5 @@
+"""Deprecated alias of :mod:`recede.server.tools.cli` (see CHANGELOG.md)."""
+
+from recede.server import _deprecated
+
+_deprecated.moved(globals(), "recede.server.tools.cli")

@@ -1,0 +1,5 @@
+"""Deprecated alias of :mod:`recede.server.engine.task` (see CHANGELOG.md)."""
+
+from recede.server import _deprecated
+
+_deprecated.moved(globals(), "recede.server.engine.task")
