@@ -184,7 +184,19 @@ def test_remote_summary_reports_what_the_server_ran(address, background, policy)
         plant = RemotePlant(client, load_task("cartpole"), background=background, policy=policy)
         try:
             before = client.planner_stats().iterations
-            result = run_closed_loop(plant, 0.05, iterations_per_step=2)
+            waited = []
+
+            def first_background_iteration() -> None:
+                # The loop does not wait for the wall clock: on a loaded machine a 0.05 s run
+                # can end before the server's first background iteration. Wait for it (not
+                # the plant's traffic: the test's own call), once, at the first control step.
+                if background and not waited:
+                    waited.append(wait_until(
+                        lambda: client.planner_stats().iterations > before, WAIT_S,
+                        "a background iteration"))
+
+            result = run_closed_loop(plant, 0.05, iterations_per_step=2,
+                                     on_step=first_background_iteration)
         finally:
             plant.close()  # stops background planning: the count below is final
         after = client.planner_stats().iterations

@@ -61,3 +61,19 @@ def test_gradient_converges_at_a_fixed_state():
     assert returns[-1] == pytest.approx(optimum, rel=_SPLINE_OPTIMUM_RTOL)
     assert returns[-1] >= optimum * (1 - 1e-9)  # the spline is a subset of iLQG's plans
     assert sum(s.winner != len(agent.planner._steps) - 1 for s in stats) > 0  # it stepped
+
+
+def test_a_node_held_at_its_bound_does_not_stall_the_others():
+    # The goal is 50 m out in x: the gradient pushes ux, already at its upper bound, ever
+    # further out, and is ~100x larger than y's. Projected out, that entry no longer sets the
+    # step's scale, and y's nodes move by a good part of their range in one step; left in, y's
+    # step would be ~1 % of it and the plan would all but stand still.
+    xml = point_xml().replace('name="goal" mocap="true" pos="0.2 0.1 0.1"',
+                              'name="goal" mocap="true" pos="50 0.5 0.1"')
+    agent = Agent(make_task(xml), planner="gradient")
+    agent.planner.reset(np.array([1.0, 0.0]))
+    stats = agent.planner_step()
+    actions = agent.best_trajectory().actions  # (T, nu)
+    np.testing.assert_array_equal(actions[:, 0], 1.0)  # ux stays at its bound
+    assert stats.winner != len(agent.planner._steps) - 1  # a step was taken, not alpha = 0
+    assert actions[:, 1].max() > 0.2  # of uy's range [-2, 2]; ~0.01 without the projection

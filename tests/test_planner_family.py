@@ -19,7 +19,7 @@ from recede.server.engine.planners import PLANNERS, SamplingBasedPlanner, docume
 from recede.server.engine.planners.cross_entropy import CrossEntropySettings
 from recede.server.engine.planners.mppi import mppi_weights
 from recede.server.engine.planners.sample_gradient import nes_utilities
-from recede.server.tools.demo import run_closed_loop
+from recede.server.tools.demo import run_closed_loop, seeded_start
 
 NAMES = sorted(PLANNERS)
 SAMPLING_BASED = [n for n in NAMES if issubclass(PLANNERS[n], SamplingBasedPlanner)]
@@ -158,10 +158,12 @@ def test_cross_entropy_noise_is_the_elite_std_floored_per_candidate():
     np.testing.assert_allclose(values[1000:].std(axis=(0, 1)), [0.15, 0.05], rtol=0.03)
 
 
-def test_cross_entropy_settings_are_mjpcs():
+def test_cross_entropy_settings():
+    # MJPC's, but for the noise (0.1 and 0.01) and the interpolation (zero-order): with those
+    # the cart-pole failed on 10 of 10 seeds.
     s = CrossEntropySettings()
     assert (s.trajectories, s.exploration, s.std_min, s.explore_fraction, s.representation) == (
-        10, 0.1, 0.01, 0.0, 0)
+        10, 0.3, 0.3, 0.0, 2)
     assert s.elites == 2  # max(N / 10, 2)
     assert CrossEntropySettings(trajectories=50).elites == 5
     assert CrossEntropySettings(trajectories=10, n_elite=30).elites == 10  # at most N
@@ -463,7 +465,8 @@ def test_ilqs_previous_policy_in_all_four_switches():
 PARTICLE = {"agent_horizon": 2.5, "agent_timestep": 0.1}
 PARTICLE_SETTINGS = {
     "sampling": {"sampling_spline_points": 11, "sampling_exploration": 0.01},
-    "cross_entropy": {"cross_entropy_spline_points": 11, "cross_entropy_representation": 2},
+    "cross_entropy": {"cross_entropy_spline_points": 11, "cross_entropy_exploration": 0.1,
+                      "cross_entropy_std_min": 0.01},  # MJPC's noise, for the fine search
     "mppi": {"mppi_spline_points": 11, "mppi_exploration": 0.01},
     "sample_gradient": {"sample_gradient_spline_points": 11,
                         "sample_gradient_exploration": 0.01},
@@ -518,24 +521,26 @@ def test_ilqs_reaches_the_particle_goal():
 
 # -- cartpole swing-up in closed loop --------------------------------------------------------------
 
-# The task's own planner (sampling) is covered in test_closed_loop; these use the task's sampling
-# settings translated to each planner (16 candidates, 10 nodes, noise 0.5 of the range's half;
-# the range is [-1, 1], so 0.5 in action units). Gradient descent and iLQG are not suited: hanging
-# straight down at rest is a stationary point of the return (the gradient is zero by symmetry),
-# and they never move (seen when this test was written). All four succeed at seeds 0 and 1.
+# The task's own planner (sampling) is covered in test_closed_loop; cross entropy, MPPI and iLQS
+# run at their defaults (iLQS reads the task's sampling_* settings), sample gradient with the
+# task's sampling settings translated (16 candidates, noise 0.5 of the range's half; the range is
+# [-1, 1], so 0.5 in action units). Gradient descent and iLQG are not suited: hanging straight
+# down at rest is a stationary point of the return (the gradient is zero by symmetry), and they
+# never move. The planner bench runs these over 10 seeds; here two of them.
 CARTPOLE = {
-    "cross_entropy": {"cross_entropy_trajectories": 16, "cross_entropy_exploration": 0.5,
-                      "cross_entropy_std_min": 0.1, "cross_entropy_representation": 2},
-    "mppi": {"mppi_trajectories": 16, "mppi_exploration": 0.5},
+    "cross_entropy": {},
+    "mppi": {},
     "sample_gradient": {"sample_gradient_samples": 16, "sample_gradient_exploration": 0.5},
-    "ilqs": {},  # the task's sampling_* settings and iLQG's defaults
+    "ilqs": {},
 }
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
 @pytest.mark.parametrize("planner", sorted(CARTPOLE))
-def test_cartpole_swings_up_in_closed_loop(planner):
-    agent = Agent("cartpole", planner=planner, seed=0, settings=CARTPOLE[planner] or None)
+def test_cartpole_swings_up_in_closed_loop(planner, seed):
+    agent = Agent("cartpole", planner=planner, seed=seed, settings=CARTPOLE[planner] or None)
+    seeded_start(agent, seed)
     result = run_closed_loop(agent, duration=6.0)
     assert result.success.success, result.success.reason
     assert result.final_cost < 0.01 * result.log.cost[0]

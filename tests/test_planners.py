@@ -103,9 +103,7 @@ def test_failed_rollouts_are_handled(planner):
             r[rollout.ctrl[..., 0].max(axis=1) > 0.1] = np.nan
             return r
 
-    # Cross entropy's noise shrinks to std_min (0.01): a wider floor keeps it exploring.
-    wider = {"cross_entropy_std_min": 0.1} if planner == "cross_entropy" else {}
-    agent = _agent(planner, task=make_task(point_xml(), Explodes), **wider)
+    agent = _agent(planner, task=make_task(point_xml(), Explodes))
     for _ in range(5):
         stats = agent.planner_step()
         assert np.isfinite(stats.best_return)

@@ -375,7 +375,8 @@ def test_bench_on_some_tasks_keeps_the_other_rows_and_marks_the_new(tmp_path, ca
             if line.startswith("| ") and not line.startswith("| task")}
     assert sorted(rows) == ["acrobot", "cartpole", "particle", "walker"]
     for task in ("acrobot", "walker"):  # kept as they were, with their own date
-        assert rows[task] == old[task][:-1] + "| 2001-02-03 |"
+        # The old success column is the successes one; the final cost's range was not measured.
+        assert rows[task] == old[task][:-7] + "| - | yes | 2001-02-03 |"
         assert "(new)" not in rows[task]
     today = json.loads(results.read_text())["date"]
     for task in ("particle", "cartpole"):
@@ -393,6 +394,21 @@ def test_bench_on_some_tasks_keeps_the_other_rows_and_marks_the_new(tmp_path, ca
                                   if line.startswith("| cartpole |"))
     dates = {r["task"]: r["date"] for r in json.loads(results.read_text())["tasks"]}
     assert dates == {"cartpole": today, "particle": today}
+
+
+def test_bench_tasks_over_seeds_reports_k_of_n_and_the_cost_range(tmp_path):
+    output, results = tmp_path / "BENCH.md", tmp_path / "tasks.json"
+    code = main(["bench", "tasks", "--tasks", "particle", "--duration", "0.1", "--seeds", "2",
+                 "--seed", "3", "--output", str(output), "--json", str(results)])
+    assert code == EXIT_FAILED  # 0.1 s is too short on either seed
+    row = json.loads(results.read_text())["tasks"][0]
+    assert (row["seeds"], row["successes"], row["success"]) == ([3, 4], 0, False)
+    finals = [run["final_cost"] for run in row["runs"]]
+    assert finals[0] != finals[1]  # another start and other noise: another trajectory
+    assert (row["final_cost_min"], row["final_cost_max"]) == (min(finals), max(finals))
+    line = next(x for x in output.read_text().splitlines() if x.startswith("| particle |"))
+    assert "| **0/2** |" in line and f"{min(finals):.4g} to {max(finals):.4g}" in line
+    assert "once per seed (2 seeds, 3-4)" in output.read_text()
 
 
 # -- examples/own_simulator.py (the README's "Bring your own simulator") ------------------------

@@ -3,8 +3,11 @@
 For each task x planner: a closed-loop run (:func:`recede.server.tools.demo.run_closed_loop`)
 from the task's ``home`` state for its demo duration (unless given), with the planner's own
 defaults and the task's ``agent_*`` settings (what ``recede demo TASK --planner NAME`` gives),
-a fixed budget of planner iterations per control step. It reports the task's success verdict,
-planner iterations per second of wall time, the real-time factor and the mean and final cost.
+a fixed budget of planner iterations per control step, once per seed (``--seeds N``). It
+reports how many seeds met the task's success criterion, whether the README says the planner
+suits the task (:data:`SUITS`: those pairs must succeed on :data:`MIN_SUCCESS_RATE` of the
+seeds, else the bench exits 1), planner iterations per second of wall time, the real-time
+factor and the median mean and final cost with the final cost's range.
 Results go to a marked section of ``BENCHMARKS.md`` and to a JSON file, with the machine. A
 task's settings tuned for its default planner (``sampling_*`` numerics, say) reach only that
 planner: the table shows what each planner does out of the box.
@@ -18,79 +21,115 @@ from collections.abc import Sequence
 
 from recede.server.engine.agent import Agent
 from recede.server.engine.planners import PLANNERS
-from recede.server.tools.bench import machine, publish, task_names
-from recede.server.tools.demo import ProgressBar, run_closed_loop
+from recede.server.tools.bench import (
+    SEEDS_NOTE,
+    cost_range_cell,
+    machine,
+    publish,
+    run_seeds,
+    seed_list,
+    seeds_text,
+    successes_cell,
+    summarise,
+    task_names,
+)
 
 BEGIN = "<!-- recede bench planners: begin -->"
 END = "<!-- recede bench planners: end -->"
 # Small and medium tasks: the humanoids, the quadrupeds, the hand and the arm take minutes per
 # planner on 2 cores and are left to `recede bench tasks` with their default planners.
 DEFAULT_TASKS = ("particle", "cartpole", "acrobot", "swimmer", "quadrotor")
-COLUMNS = ("task", "planner", "success", "iterations/s", "real-time factor", "mean cost",
-           "final cost", "wall (s)")
+COLUMNS = ("task", "planner", "suits", "successes", "iterations/s", "real-time factor",
+           "mean cost", "final cost", "final cost range", "wall (s)")
+
+
+# The tasks each planner is meant for (of DEFAULT_TASKS), as the README's "Which planner for
+# which task" says (tests/test_bench_planners.py keeps the two the same). The bench holds each
+# pair to MIN_SUCCESS_RATE of its seeds; the other pairs it runs and shows, unheld.
+SUITS = {
+    "sampling": ("particle", "cartpole", "acrobot", "quadrotor"),
+    "gradient": ("particle", "quadrotor"),
+    "ilqg": ("particle", "swimmer", "quadrotor"),
+    "ilqs": ("particle", "cartpole", "swimmer", "quadrotor"),
+    "robust_sampling": ("particle", "cartpole", "acrobot"),
+    "cross_entropy": ("particle", "cartpole"),
+    "sample_gradient": ("particle", "cartpole"),
+    "mppi": ("particle", "cartpole", "acrobot"),
+}
+MIN_SUCCESS_RATE = 0.9
+
+
+def suits(planner: str, task: str) -> bool:
+    """Whether the README says ``planner`` is meant for ``task``."""
+    return task in SUITS.get(planner, ())
 
 
 def bench_planners(tasks: Sequence[str] = DEFAULT_TASKS, planners: Sequence[str] | None = None,
-                   duration: float | None = None, iterations: int = 1, seed: int = 0,
-                   progress: bool = True) -> list[dict]:
-    """Runs each task with each planner in closed loop; returns one row per pair.
+                   duration: float | None = None, iterations: int = 1,
+                   seeds: Sequence[int] = (0,), progress: bool = True) -> list[dict]:
+    """Runs each task with each planner in closed loop, once per seed; one row per pair.
 
     Args:
         tasks: task names.
         planners: planner names (default: every registered planner).
         duration: sim seconds per run (default: each task's ``demo_duration``).
         iterations: planner iterations per control step.
-        seed: the agents' seed.
+        seeds: the seeds (:func:`recede.server.tools.bench.run_seeds`).
         progress: a progress bar per run on stderr.
+
+    Returns:
+        One :func:`recede.server.tools.bench.summarise` row per pair, with ``suits``
+        (:func:`suits`) and ``held``: for a pair it suits, whether at least
+        :data:`MIN_SUCCESS_RATE` of the seeds succeeded (None for the others).
     """
     rows = []
     for task in tasks:
         for planner in planners or sorted(PLANNERS):
-            with Agent(task, planner=planner, seed=seed) as agent:
-                span = duration if duration is not None else agent.task.demo_duration
-                bar = ProgressBar(label=f"{task:<12} {planner:<16} ") if progress else None
-                result = run_closed_loop(agent, span, iterations, progress=bar)
-            verdict = result.success
-            rows.append({
-                "task": result.task, "planner": result.planner,
-                "success": None if verdict is None else bool(verdict.success),
-                "reason": None if verdict is None else verdict.reason,
-                "iterations": result.iterations, "sim_time": result.sim_time,
-                "wall_time": result.wall_time,
-                "iterations_per_second": result.iterations / max(result.wall_time, 1e-9),
-                "realtime_factor": result.realtime_factor,
-                "mean_cost": result.mean_cost, "final_cost": result.final_cost,
-                "iterations_per_step": iterations,
-            })
+            runs = run_seeds(lambda seed, t=task, p=planner: Agent(t, planner=p, seed=seed),
+                             seeds, duration, iterations, label=f"{task:<12} {planner:<16}",
+                             progress=progress)
+            row = summarise(runs, iterations)
+            row["suits"] = suits(row["planner"], row["task"])
+            row["held"] = None
+            if row["suits"] and row["successes"] is not None:
+                row["held"] = row["successes"] >= MIN_SUCCESS_RATE * len(runs)
+            rows.append(row)
             if progress:
-                r = rows[-1]
-                print(f"  {task} {planner}: success {r['success']}, "
-                      f"{r['iterations_per_second']:.0f} it/s, {r['realtime_factor']:.2f}x real "
-                      f"time, mean cost {r['mean_cost']:.4g}", file=sys.stderr)
+                print(f"  {task} {planner}: success {successes_cell(row)}, "
+                      f"{row['iterations_per_second']:.0f} it/s, {row['realtime_factor']:.2f}x "
+                      f"real time, mean cost {row['mean_cost']:.4g}", file=sys.stderr)
     return rows
 
 
 def _cells(r: dict) -> list[str]:
-    verdict = "-" if r["success"] is None else ("yes" if r["success"] else "**no**")
-    return [r["task"], r["planner"], verdict, f"{r['iterations_per_second']:.0f}",
-            f"{r['realtime_factor']:.2f}", f"{r['mean_cost']:.4g}", f"{r['final_cost']:.4g}",
+    successes = successes_cell(r).strip("*")
+    if r["held"] is False or (r["held"] is None and r["success"] is False):
+        successes = f"**{successes}**"  # a claim that failed, or a failure where none is claimed
+    return [r["task"], r["planner"], "yes" if r["suits"] else "no", successes,
+            f"{r['iterations_per_second']:.0f}", f"{r['realtime_factor']:.2f}",
+            f"{r['mean_cost']:.4g}", f"{r['final_cost']:.4g}", cost_range_cell(r),
             f"{r['wall_time']:.1f}"]
 
 
 def markdown(rows: Sequence[dict], host: dict, date: str) -> list[str]:
     """The BENCHMARKS.md section of a run."""
     budget = rows[0]["iterations_per_step"] if rows else 1
+    claimed = [r for r in rows if r["suits"]]
+    held = sum(bool(r["held"]) for r in claimed)
     lines = [
         BEGIN,
         "## Planners x tasks in closed loop (`recede bench planners`)",
         "",
         f"Machine: {host['cpu']}, {host['cpus']} CPUs; Python {host['python']}, MuJoCo "
-        f"{host['mujoco']}; run on {date}. Each task runs from its `home` keyframe for its demo "
-        f"duration with {budget} planner iteration(s) per control step (seed 0), each planner "
-        "with its own default settings and the task's `agent_*` settings (as `recede demo TASK "
-        "--planner NAME`): a task's settings tuned for its default planner reach that planner "
-        "only. Iterations/s is planner iterations over the run's wall time (physics and cost "
-        "included).",
+        f"{host['mujoco']}; run on {date}. Each task runs for its demo duration with {budget} "
+        f"planner iteration(s) per control step, once per seed ({seeds_text(rows)}), each "
+        "planner with its own default settings and the task's `agent_*` settings (as `recede "
+        "demo TASK --planner NAME`): a task's settings tuned for its default planner reach that "
+        f"planner only. {SEEDS_NOTE} Iterations/s is planner iterations over the run's wall "
+        "time (physics and cost included). *Suits*: the README says the planner is meant for "
+        f"the task, and the bench holds it to at least {MIN_SUCCESS_RATE:.0%} of the seeds "
+        f"({held} of {len(claimed)} such pairs held in this run); in bold, a held pair that "
+        "fell short, or a failure elsewhere.",
         "",
         "| " + " | ".join(COLUMNS) + " |",
         "|" + "---|" * len(COLUMNS),
@@ -114,8 +153,14 @@ def main(args) -> int:
               f"{', '.join(sorted(PLANNERS))}", file=sys.stderr)
         return 2
     planners = [p.lower() for p in args.planners] or None
-    rows = bench_planners(given[0], planners, args.duration, args.iterations, args.seed)
+    rows = bench_planners(given[0], planners, args.duration, args.iterations,
+                          seed_list(args.seed, args.seeds))
     host, date = machine(), time.strftime("%Y-%m-%d")
     publish(markdown(rows, host, date), 0, args.output, args.json,
             {"machine": host, "date": date, "runs": rows}, BEGIN, END)
-    return 0
+    short = [f"{r['planner']} on {r['task']} ({successes_cell(r).strip('*')})"
+             for r in rows if r["held"] is False]
+    if short:
+        print(f"recede bench planners: below {MIN_SUCCESS_RATE:.0%} where the README says the "
+              f"planner suits the task: {', '.join(short)}", file=sys.stderr)
+    return 1 if short else 0

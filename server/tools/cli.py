@@ -98,7 +98,7 @@ def _check_tasks(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from recede.server.engine.agent import Agent
-    from recede.server.tools.demo import ProgressBar, run_closed_loop
+    from recede.server.tools.demo import ProgressBar, run_closed_loop, seeded_start
 
     if args.view is not None:
         return _demo_view(args)
@@ -125,6 +125,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             f"({substeps * agent.model.opt.timestep:g} s)",
             file=sys.stderr,
         )
+        seeded_start(agent, args.seed)
         with _video(args, agent, duration) as video:
             result = run_closed_loop(
                 agent, duration, args.iterations, progress=ProgressBar(label=f"{agent.task.name} "),
@@ -150,7 +151,7 @@ def _demo_remote(args: argparse.Namespace) -> int:
     from recede.client import Agent as RemoteAgent
     from recede.client import AgentError
     from recede.server.engine.registry import load_task
-    from recede.server.tools.demo import ProgressBar, run_closed_loop
+    from recede.server.tools.demo import ProgressBar, run_closed_loop, seeded_start
     from recede.server.tools.live import TransportError, remote_plant
 
     if args.zenoh and not _ENDPOINT.match(args.zenoh):
@@ -183,6 +184,7 @@ def _demo_remote(args: argparse.Namespace) -> int:
                     f"({plant.streams.server})")
         print(f"recede demo: {task.name} on {args.server} ({plant.planner.name}, {mode}) "
               f"for {duration:g} s", file=sys.stderr)
+        seeded_start(plant, args.seed)
         video = stack.enter_context(_video(args, plant, duration))  # closed before the plant
         result = run_closed_loop(plant, duration, args.iterations,
                                  progress=ProgressBar(label=f"{task.name} "), on_step=video)
@@ -318,11 +320,20 @@ def _cmd_health(args: argparse.Namespace) -> int:
     return 0 if reply.status == health_pb2.HealthCheckResponse.SERVING else EXIT_FAILED
 
 
+def _closed_loop_bench_error(args: argparse.Namespace) -> str | None:
+    """What is wrong with the options the closed-loop benches share (None: nothing)."""
+    if args.iterations < 1:
+        return f"--iterations must be >= 1, got {args.iterations}"
+    if args.seeds < 1:
+        return f"--seeds must be >= 1, got {args.seeds}"
+    return None
+
+
 def _cmd_bench_tasks(args: argparse.Namespace) -> int:
     from recede.server.tools.bench import main as bench
 
-    if args.iterations < 1:
-        print("recede: --iterations must be >= 1", file=sys.stderr)
+    if (error := _closed_loop_bench_error(args)) is not None:
+        print(f"recede: {error}", file=sys.stderr)
         return EXIT_USAGE
     return bench(args)
 
@@ -330,8 +341,8 @@ def _cmd_bench_tasks(args: argparse.Namespace) -> int:
 def _cmd_bench_planners(args: argparse.Namespace) -> int:
     from recede.server.tools.bench_planners import main as bench_planners
 
-    if args.iterations < 1:
-        print("recede: --iterations must be >= 1", file=sys.stderr)
+    if (error := _closed_loop_bench_error(args)) is not None:
+        print(f"recede: {error}", file=sys.stderr)
         return EXIT_USAGE
     return bench_planners(args)
 
@@ -398,7 +409,9 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     _task_paths(p)
     p.add_argument("--planner", help="planner name (default: the task's agent_planner)")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the task's)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed (default 0): the planner's, and beyond 0 a small random "
+                   "start velocity as well (N(0, 0.01) per degree of freedom)")
     p.add_argument("--iterations", type=int, default=1,
                    help="planner iterations per control step (default 1)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
@@ -571,7 +584,10 @@ def _closed_loop_bench_options(p: argparse.ArgumentParser, section: str, results
     p.add_argument("--duration", type=float, help="sim seconds per run (default: the task's)")
     p.add_argument("--iterations", type=int, default=1,
                    help="planner iterations per control step (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="runs per row, with seeds SEED to SEED+N-1 (default 1); rows report "
+                   "the seeds that succeeded and the final cost's range")
     p.add_argument("--output", default="BENCHMARKS.md",
                    help=f"markdown file whose {section} section is replaced (default "
                    "BENCHMARKS.md; '' to skip)")

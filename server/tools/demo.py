@@ -148,6 +148,32 @@ class DemoResult:
         return out
 
 
+# The std of the velocity (m/s or rad/s, per degree of freedom) a seed > 0 adds to the start:
+# small enough to leave the task as it was, large enough to set a closed loop that amplifies
+# rounding onto another trajectory, as another processor or MuJoCo release would.
+START_QVEL_STD = 0.01
+
+
+def seeded_start(agent, seed: int) -> None:
+    """Starts a run of seed ``seed`` from the agent's current state, varied by seed.
+
+    Seed 0 starts exactly there (the task's ``home`` state, as MJPC does); any other seed adds
+    a velocity drawn from ``N(0, START_QVEL_STD)`` per degree of freedom, from a generator of its
+    own (the agent's planner and transition keep theirs). Results over several seeds then say
+    what a closed loop does from nearly the same start, not only what one rounding of one
+    trajectory does.
+
+    Args:
+        agent: the agent, its plant at the start, or a local plant under a remote agent
+            (:class:`recede.client.loop.RemotePlant`, which sends the new state to the server).
+        seed: the run's seed (the agent's own, by convention).
+    """
+    if seed == 0:
+        return
+    rng = np.random.default_rng([seed, 0x57A27])
+    agent.set_state(qvel=agent.state.qvel + rng.normal(0.0, START_QVEL_STD, agent.model.nv))
+
+
 def run_closed_loop(
     agent: Agent,
     duration: float,

@@ -14,7 +14,7 @@
     <!-- Cost terms: user="norm weight weight_lo weight_hi [norm params]". -->
     <user name="Control" dim="6" user="0 0.1 0 1"/>
     <user name="Height" dim="1" user="0 10 0 100"/>
-    <user name="Rotation" dim="1" user="0 3 0 10"/>
+    <user name="Rotation" dim="1" user="0 10 0 30"/>
     <user name="Speed" dim="1" user="0 1 0 10"/>
     <framepos name="trace0" objtype="site" objname="torso"/>
     <framepos name="torso_position" objtype="site" objname="torso"/>

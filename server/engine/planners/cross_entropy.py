@@ -44,9 +44,9 @@ class CrossEntropySettings:
     spline_points: int = setting(
         10, kind=int, lower=1, upper=512, doc="spline nodes of the plan (S)")
     exploration: float = setting(
-        0.1, lower=0.0, doc="initial noise std, and the std of exploring candidates (action units)")
+        0.3, lower=0.0, doc="initial noise std, and the std of exploring candidates (action units)")
     std_min: float = setting(
-        0.01, lower=0.0, doc="smallest noise std of the other candidates (action units)")
+        0.3, lower=0.0, doc="smallest noise std of the other candidates (action units)")
     n_elite: int = setting(
         0, kind=int, lower=0, upper=4096,
         doc="elite candidates the distribution is refit to; 0: max(N // 10, 2); at most N")
@@ -54,7 +54,7 @@ class CrossEntropySettings:
         0.0, lower=0.0, upper=1.0,
         doc="fraction of candidates drawn with at least the initial std")
     representation: int = setting(
-        0, kind=int, choices={0: "zero", 1: "linear", 2: "cubic"},
+        2, kind=int, choices={0: "zero", 1: "linear", 2: "cubic"},
         doc="spline interpolation (MJPC's default: zero-order)")
 
     @property

@@ -11,6 +11,9 @@ interpolation matrix from nodes to knot actions. A line search over step sizes
 
 The direction ``delta`` is the negative gradient scaled so that its largest entry, relative to
 its actuator's half control range, is 1: at ``alpha = 1`` some node moves by half its range.
+The gradient is projected first: a node at a bound of its control range whose entry pushes it
+further out gets a zero entry (its clipped step could not move it, and as the largest entry it
+would shrink every other node's step).
 MJPC steps along the raw gradient, whose useful step sizes then depend on the cost's scale (its
 README's known limitation); the scaled direction makes the line search's range fit every task.
 """
@@ -114,6 +117,11 @@ class GradientPlanner(Planner):
         d = self.derivatives.compute(traj, config)
         du, _ = return_gradient(d)
         grad = self.knots.matrix.T @ du  # (S, nu)
+        # Projected gradient: a node at a bound that the gradient pushes further out cannot
+        # move, so its entry is dropped; left in, it could be the largest and shrink every
+        # other node's step to nothing (a gripper closed on an object, held at its bound).
+        grad = np.where(((theta <= lo) & (grad > 0.0)) | ((theta >= hi) & (grad < 0.0)),
+                        0.0, grad)
         phases["derivatives"] = _time.perf_counter() - t0
         phases["derivatives.transition"] = d.transition_seconds
         half_range = 0.5 * (hi - lo)

@@ -40,7 +40,7 @@ class MPPISettings:
     spline_points: int = setting(
         10, kind=int, lower=1, upper=512, doc="spline nodes of the plan (S)")
     exploration: float = setting(
-        0.1, lower=0.0, doc="noise std relative to half the control range")
+        0.3, lower=0.0, doc="noise std relative to half the control range")
     temperature: float = setting(
         0.5, lower=0.0, lower_open=True, upper=1e6,
         doc="temperature, in standard deviations of the candidates' returns (dimensionless)")
