@@ -37,6 +37,18 @@ def _pem(what: str, value: Pem | None) -> bytes | None:
         raise ValueError(f"{what}: cannot read {value}: {e.strerror}") from None
 
 
+def without_fork_handlers() -> None:
+    """Turns gRPC's fork handlers off for this process, unless the user chose otherwise.
+
+    With a channel open, gRPC's handlers (grpcio 1.80 to at least 1.86) can crash a child that
+    ``subprocess`` forks before it executes (grpc/grpc#43055): ``recede demo --server --video``
+    lost its ffmpeg 2 runs in 10 under load. recede never forks a process that uses gRPC, so it
+    needs none of them. gRPC reads ``GRPC_ENABLE_FORK_SUPPORT`` when it first starts, at the
+    first channel or server; an explicit value in the environment is kept.
+    """
+    os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "false")
+
+
 def read_token(path: str | os.PathLike | None = None) -> str | None:
     """A token from a file (stripped), else from ``$RECEDE_TOKEN``, else None.
 
@@ -101,6 +113,7 @@ def open_channel(address: str, *, token: str | None = None,
     """
     if (private_key is None) != (certificate_chain is None):
         raise ValueError("a client certificate needs both private_key and certificate_chain")
+    without_fork_handlers()
     given = any(v is not None for v in (root_certificates, private_key, certificate_chain))
     if tls is False and given:
         raise ValueError("certificates were given with tls=False")

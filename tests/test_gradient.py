@@ -77,3 +77,22 @@ def test_a_node_held_at_its_bound_does_not_stall_the_others():
     np.testing.assert_array_equal(actions[:, 0], 1.0)  # ux stays at its bound
     assert stats.winner != len(agent.planner._steps) - 1  # a step was taken, not alpha = 0
     assert actions[:, 1].max() > 0.2  # of uy's range [-2, 2]; ~0.01 without the projection
+
+
+def test_each_actuator_is_also_searched_along_its_own_direction():
+    agent = Agent(make_task(point_xml()), planner="gradient")
+    planner = agent.planner
+    theta = np.zeros((planner.settings.spline_points, 2))
+    grad = np.zeros_like(theta)
+    grad[:, 0] = np.linspace(1.0, 2.0, len(theta))  # ux: range [-1, 1]; uy: no gradient
+    values = planner._actuator_candidates(theta, grad, np.array([1.0, 2.0]))
+    steps = 10.0 ** (-0.5 * np.arange(4))  # the default actuator_steps = 4
+    assert values.shape == (4,) + theta.shape  # uy, with a zero gradient, gets none
+    np.testing.assert_array_equal(values[..., 1], 0.0)  # only ux's nodes move
+    # Down the gradient, the largest entry by the step size in half ranges (1 for ux).
+    np.testing.assert_allclose(values[..., 0], -steps[:, None] * grad[None, :, 0] / 2.0)
+    # With actuator_steps = 0 the batch is the full direction's steps alone (MJPC's).
+    mjpc = Agent(make_task(point_xml()), planner="gradient",
+                 settings={"gradient_actuator_steps": 0})
+    assert mjpc.planner_step().rollouts == 1 + mjpc.planner.settings.trajectories
+    assert agent.planner_step().rollouts == 1 + planner.settings.trajectories + 2 * 4

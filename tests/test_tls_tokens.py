@@ -276,3 +276,14 @@ def test_the_node_example_sends_the_token_over_tls(tls_server, pki):
                         timeout=60)
     assert ok.returncode == 0, ok.stderr
     assert json.loads(ok.stdout)["iterations"] == 5
+
+
+def test_channels_turn_grpcs_fork_handlers_off_unless_the_user_chose(monkeypatch):
+    # With them on, a subprocess forked while a channel is open can die before it executes
+    # (grpc/grpc#43055: the remote demo's ffmpeg, 2 runs in 10 under load).
+    monkeypatch.delenv("GRPC_ENABLE_FORK_SUPPORT", raising=False)
+    open_channel("127.0.0.1:1").close()
+    assert os.environ["GRPC_ENABLE_FORK_SUPPORT"] == "false"
+    monkeypatch.setenv("GRPC_ENABLE_FORK_SUPPORT", "true")
+    open_channel("127.0.0.1:1").close()
+    assert os.environ["GRPC_ENABLE_FORK_SUPPORT"] == "true"

@@ -567,9 +567,11 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         help="every planner on the small and medium tasks in closed loop",
         description="Run each task with each registered planner in closed loop from its home "
         "keyframe, the planner's own default settings, a fixed number of planner iterations per "
-        "control step, for the task's demo duration; report success, planner iterations per "
-        "second, real-time factor and mean and final cost. Writes a section of BENCHMARKS.md "
-        "and a JSON file. A planner that fails a task is a result, not an error: exits 0.",
+        "control step, for the task's demo duration, once per seed; report the seeds that "
+        "succeeded, planner iterations per second, real-time factor, mean and final cost and "
+        "the final cost's range. Writes a section of BENCHMARKS.md and a JSON file. A planner "
+        "that fails a task it is not meant for is a result, not an error; exits 1 when one "
+        "succeeds on fewer than 9 seeds in 10 on a task the README says it suits.",
     )
     pl.add_argument("--tasks", nargs="+", default=[], metavar="NAME_OR_PATH",
                     help="tasks to run (default: particle cartpole acrobot swimmer quadrotor)")

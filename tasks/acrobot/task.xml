@@ -5,9 +5,9 @@
     <numeric name="agent_planner" data="0"/>
     <numeric name="agent_horizon" data="2.0"/>
     <numeric name="agent_timestep" data="0.01"/>
-    <numeric name="sampling_trajectories" data="16"/>
+    <numeric name="sampling_trajectories" data="32"/>
     <numeric name="sampling_spline_points" data="10"/>
-    <numeric name="sampling_exploration" data="0.3"/>
+    <numeric name="sampling_exploration" data="0.2"/>
   </custom>
 
   <sensor>

@@ -3,9 +3,10 @@
 Terms (after MJPC's PickAndPlace): Reach (grasp point between the fingers minus the box),
 Bring (box minus goal position), Orientation (rotation vector from the goal orientation to the
 box's), Grasp (finger opening minus the opening wanted at this distance: open far from the box,
-closing between 6 and 3 cm), Point Down (the gripper's axis minus straight down), Posture (arm
-joint angles from home), Joint Vel. (the arm's joint velocities). Success: at the end the box is
-within 3 cm of the goal position and 30 degrees of its orientation, off the table.
+closing between 3 and 1 cm, so that it grips the box near its centre: closed from 3 cm on, the
+box hung off-centre in the grip and swung), Point Down (the gripper's axis minus straight down),
+Posture (arm joint angles from home), Joint Vel. (the arm's joint velocities). Success: at the
+end the box is within 3 cm of the goal position and 30 degrees of its orientation, off the table.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from recede.server import ClosedLoopLog, Rollout, Success, Task, quat
 _POSITION_TOLERANCE_M = 0.03
 _ANGLE_TOLERANCE_RAD = np.deg2rad(30.0)
 _OPEN_M = 0.04  # finger travel, fully open
-_CLOSE_FROM_M, _CLOSED_AT_M = 0.06, 0.03  # reach distances where the fingers start/finish closing
+_CLOSE_FROM_M, _CLOSED_AT_M = 0.03, 0.01  # reach distances where the fingers start/finish closing
 
 
 class Panda(Task):

@@ -11,6 +11,12 @@ interpolation matrix from nodes to knot actions. A line search over step sizes
 
 The direction ``delta`` is the negative gradient scaled so that its largest entry, relative to
 its actuator's half control range, is 1: at ``alpha = 1`` some node moves by half its range.
+The same batch also tries each actuator's own part of the direction (``delta`` with the other
+actuators' entries zeroed, rescaled so that its largest entry is its half range) at
+``actuator_steps`` step sizes ``1, 10^-0.5, 10^-1, ...``: a subspace search against gradient
+descent's ill-conditioning, where an actuator with a strongly curved cost (an arm's shoulder,
+which moves the load) sets the full direction's step and a weakly coupled one (its wrist, which
+only turns it) barely moves. On the panda the wrist then turned the box by 20 degrees more.
 The gradient is projected first: a node at a bound of its control range whose entry pushes it
 further out gets a zero entry (its clipped step could not move it, and as the largest entry it
 would shrink every other node's step).
@@ -58,6 +64,14 @@ class GradientSettings:
     fd_centered: bool = setting(False, kind=bool, doc="centred (1) or forward (0) differences")
     min_linesearch_step: float = setting(1e-6, lower=0.0, lower_open=True, upper=1.0,
                                          doc="smallest line-search step (of half the range)")
+    actuator_steps: int = setting(
+        4, kind=int, lower=0, upper=16,
+        doc="step sizes tried along each actuator's own part of the direction "
+        "(1, 10^-0.5, 0.1, ...; 0: the full direction only, as MJPC)")
+
+
+# The most actuators searched along their own directions in one iteration (it bounds the work).
+_MAX_OWN_SEARCHES = 16
 
 
 class GradientPlanner(Planner):
@@ -69,6 +83,11 @@ class GradientPlanner(Planner):
     settings_type = GradientSettings
     differentiable = True
 
+    @classmethod
+    def candidates(cls, settings: GradientSettings, robust=None) -> int:
+        """The line search's steps, and each actuator's own steps for up to 16 actuators."""
+        return settings.trajectories + settings.actuator_steps * _MAX_OWN_SEARCHES
+
     def __init__(self, problem: PlanningProblem, settings: GradientSettings,
                  rng: np.random.Generator):
         super().__init__(problem, settings, rng)
@@ -77,6 +96,8 @@ class GradientPlanner(Planner):
                                   settings.spline_points, settings.representation,
                                   problem.ctrl_lower, problem.ctrl_upper)
         self._steps = line_search_steps(settings.trajectories, settings.min_linesearch_step)
+        # (K,) the step sizes along each actuator's own direction: 1, 10^-0.5, 10^-1, ...
+        self._actuator_steps = 10.0 ** (-0.5 * np.arange(settings.actuator_steps))
         self.reset()
 
     def reset(self, initial_action: np.ndarray | None = None) -> None:
@@ -131,9 +152,11 @@ class GradientPlanner(Planner):
                                phases["nominal"], phases)
         direction = -grad / largest  # the largest node step at alpha = 1 is half its range
 
-        # 3. Line search: every step size in one batch.
+        # 3. Line search: every step size in one batch, the actuators' own directions first.
         t0 = _time.perf_counter()
         values = np.clip(theta[None] + self._steps[:, None, None] * direction[None], lo, hi)
+        if len(self._actuator_steps):
+            values = np.concatenate([self._actuator_candidates(theta, grad, half_range), values])
         trial, failed = p.engine.rollout(start, self.knots.actions(values))
         ev = evaluate(terms, config.weights, config.risk, p.task.residuals(trial, config.params),
                       failed)
@@ -145,4 +168,30 @@ class GradientPlanner(Planner):
         self._publish(SplinePolicy(nodes, values[winner], s.representation, lo, hi),
                       trajectory_of(trial, winner, ev, p.task.spec.traces), trial)
         return self._stats(t_begin, best, nominal_return, winner, int(ev.failed.sum()),
-                           1 + len(self._steps), phases["nominal"] + phases["linesearch"], phases)
+                           1 + len(values), phases["nominal"] + phases["linesearch"], phases)
+
+    def _actuator_candidates(self, theta: np.ndarray, grad: np.ndarray,
+                             half_range: np.ndarray) -> np.ndarray:
+        """The candidates along each actuator's own part of the direction.
+
+        Args:
+            theta: ``(S, nu)`` the nominal's nodes.
+            grad: ``(S, nu)`` the (projected) gradient with respect to them.
+            half_range: ``(nu,)`` half of each actuator's control range.
+
+        Returns:
+            ``(A * K, S, nu)`` clipped node values: for each of the ``A`` actuators with a
+            non-zero gradient (at most :data:`_MAX_OWN_SEARCHES` of them, those whose gradient
+            is largest relative to their range), ``theta`` with only that actuator's nodes moved
+            along ``-grad``, its largest by ``alpha`` half ranges, for the ``K`` step sizes.
+        """
+        lo, hi = self.problem.ctrl_lower, self.problem.ctrl_upper
+        largest = np.abs(grad).max(axis=0) / half_range  # (nu,)
+        moving = np.flatnonzero(largest > 0.0)  # (A,)
+        if len(moving) > _MAX_OWN_SEARCHES:  # the actuators whose gradient is largest
+            moving = np.sort(moving[np.argsort(-largest[moving])[:_MAX_OWN_SEARCHES]])
+        own = np.zeros((len(moving),) + theta.shape)  # (A, S, nu)
+        own[np.arange(len(moving)), :, moving] = -grad[:, moving].T / largest[moving, None]
+        steps = self._actuator_steps[None, :, None, None]  # (1, K, 1, 1)
+        values = theta[None, None] + steps * own[:, None]  # (A, K, S, nu)
+        return np.clip(values.reshape((-1,) + theta.shape), lo, hi)
