@@ -16,7 +16,7 @@ actuators' entries zeroed, rescaled so that its largest entry is its half range)
 ``actuator_steps`` step sizes ``1, 10^-0.5, 10^-1, ...``: a subspace search against gradient
 descent's ill-conditioning, where an actuator with a strongly curved cost (an arm's shoulder,
 which moves the load) sets the full direction's step and a weakly coupled one (its wrist, which
-only turns it) barely moves. On the panda the wrist then turned the box by 20 degrees more.
+only turns it) barely moves: the panda's wrist, which alone never turned the box back.
 The gradient is projected first: a node at a bound of its control range whose entry pushes it
 further out gets a zero entry (its clipped step could not move it, and as the largest entry it
 would shrink every other node's step).
