@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from recede.server.engine.agent import Agent
-from recede.server.tools.bench import machine, write_section
+from recede.server.tools.bench import machine
+from recede.server.tools.report import write_section
 
 ROOT = Path(__file__).resolve().parent.parent
 BEGIN = "<!-- bench_robust: begin -->"

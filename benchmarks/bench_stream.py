@@ -25,7 +25,8 @@ import numpy as np
 
 from recede.client import Agent as RemoteAgent
 from recede.client import start_server
-from recede.client.stream import Streams, state_message
+from recede.client.stream import Streams
+from recede.protocol.messages import state_fields_message
 from recede.protocol.streams import OUTPUT_STREAMS
 from recede.protocol.zenoh_config import free_loopback_port
 
@@ -49,7 +50,7 @@ def _zenoh_round_trips(streams: Streams, agent_id: str, actions, n: int, t0: flo
     out = np.empty(n)
     for i in range(n):
         t = t0 + i * 1e-3
-        payload = state_message(t, qpos=[0.001 * i, 3.0], qvel=qvel).SerializeToString()
+        payload = state_fields_message(t, qpos=[0.001 * i, 3.0], qvel=qvel).SerializeToString()
         start = time.perf_counter()
         streams.publish_state(agent_id, payload)
         while actions.get(timeout=10.0).time != t:

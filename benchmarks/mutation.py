@@ -681,9 +681,9 @@ def markdown(results: dict) -> list[str]:
 
 def write_section(path: Path, lines: list[str]) -> None:
     """Replaces (or appends) the mutation section of a markdown file (the benches' helper)."""
-    from recede.server.tools import bench as taskbench
+    from recede.server.tools.report import write_section as write
 
-    taskbench.write_section(path, lines, begin=BEGIN, end=END)
+    write(path, lines, begin=BEGIN, end=END)
 
 
 # --- command line --------------------------------------------------------------------------------

@@ -28,14 +28,20 @@ import numpy as np
 
 from recede.client.channel import TOKEN_ENV, Pem, open_channel
 from recede.protocol.messages import (
+    PlannerStats,
     array,
     parameter_message,
     policy_from_message,
     settings_message,
+    state_fields_message,
+    state_from_message,
     state_message,
+    stats_from_message,
 )
 from recede.protocol.policy import PublishedPolicy
 from recede.protocol.state import State
+from recede.protocol.streams import agent_of
+from recede.protocol.zenoh_config import reachable_endpoint
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
@@ -112,38 +118,6 @@ def model_mjb(model: mujoco.MjModel) -> bytes:
     buffer = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
     mujoco.mj_saveModel(model, None, buffer)
     return buffer.tobytes()
-
-
-@dataclass(frozen=True)
-class PlannerStats:
-    """Statistics of the last planning iteration (see ``recede.v1.PlannerStats``)."""
-
-    iterations: int
-    best_return: float
-    nominal_return: float
-    improvement: float
-    failed: int
-    iteration_seconds: float
-    phases: dict
-    iterations_per_second: float
-
-
-def _stats(message: pb.PlannerStats) -> PlannerStats:
-    return PlannerStats(message.iterations, message.best_return, message.nominal_return,
-                        message.improvement, message.failed, message.iteration_seconds,
-                        dict(message.phases), message.iterations_per_second)
-
-
-def _state(message: pb.State) -> State:
-    def a(values, shape=None):
-        out = np.asarray(values, dtype=float)
-        return out.reshape(shape) if shape else out
-
-    return State(
-        time=message.time, qpos=a(message.qpos), qvel=a(message.qvel), act=a(message.act),
-        mocap_pos=a(message.mocap_pos, (-1, 3)), mocap_quat=a(message.mocap_quat, (-1, 4)),
-        userdata=a(message.userdata),
-    )
 
 
 def start_server(*args: str, token: str | None = None) -> tuple[subprocess.Popen, str]:
@@ -322,11 +296,7 @@ class Agent(contextlib.AbstractContextManager):
             raise RuntimeError(
                 f"the server at {self.server_address} listens on no Zenoh endpoint (it connects "
                 f"to {', '.join(info.zenoh_connect) or 'nothing'}); connect there instead")
-        endpoint = info.zenoh_listen[0]
-        host = self.server_address.rsplit(":", 1)[0]
-        for anywhere in ("0.0.0.0", "[::]"):  # a wildcard listener: reach it where gRPC is
-            endpoint = endpoint.replace(f"/{anywhere}:", f"/{host}:")
-        return endpoint
+        return reachable_endpoint(info.zenoh_listen[0], self.server_address)
 
     def open_streams(self, connect: str | None = None, config_file: str | None = None):
         """A :class:`recede.client.stream.Streams` session on this agent's server.
@@ -342,7 +312,7 @@ class Agent(contextlib.AbstractContextManager):
             raise RuntimeError(f"agent {self.agent_id} is not streamed (server runs --no-zenoh)")
         if connect is None and config_file is None:
             connect = self.zenoh_endpoint()
-        return Streams(connect, config_file=config_file, server=key.split("/")[1])
+        return Streams(connect, config_file=config_file, server=agent_of(key)[0])
 
     def get_model(self) -> mujoco.MjModel:
         """The agent's compiled model as the server has it (``GetModel``), e.g. to draw it.
@@ -409,23 +379,18 @@ class Agent(contextlib.AbstractContextManager):
             The new state (after the task's transition); with ``return_action``,
             ``(state, action)``.
         """
-        message = pb.State()
-        if time is not None:
-            message.time = float(time)
-        for name, value in (("qpos", qpos), ("qvel", qvel), ("act", act),
-                            ("mocap_pos", mocap_pos), ("mocap_quat", mocap_quat),
-                            ("userdata", userdata)):
-            if value is not None:
-                getattr(message, name).extend(np.asarray(value, dtype=float).ravel().tolist())
+        message = state_fields_message(time, qpos=qpos, qvel=qvel, act=act, mocap_pos=mocap_pos,
+                                       mocap_quat=mocap_quat, userdata=userdata)
         response = self._call("SetState", pb.SetStateRequest(
             agent_id=self.agent_id, state=message, return_action=return_action))
         if return_action:
-            return _state(response.state), np.asarray(response.action)
-        return _state(response.state)
+            return state_from_message(response.state), np.asarray(response.action)
+        return state_from_message(response.state)
 
     def get_state(self) -> State:
         """The agent's state."""
-        return _state(self._call("GetState", pb.GetStateRequest(agent_id=self.agent_id)).state)
+        request = pb.GetStateRequest(agent_id=self.agent_id)
+        return state_from_message(self._call("GetState", request).state)
 
     def get_action(self, time: float | None = None, averaging_duration: float = 0.0,
                    nominal_action: bool = False, use_previous_policy: bool = False) -> np.ndarray:
@@ -456,17 +421,18 @@ class Agent(contextlib.AbstractContextManager):
         """Runs planner iterations (or iterates until ``deadline_seconds`` of wall time)."""
         response = self._call("PlannerStep", pb.PlannerStepRequest(
             agent_id=self.agent_id, iterations=iterations, deadline_seconds=deadline_seconds))
-        return _stats(response.stats)
+        return stats_from_message(response.stats)
 
     def step(self, use_previous_policy: bool = False, steps: int = 1) -> State:
         """Advances the server's plant ``steps`` physics steps with the policy."""
         response = self._call("Step", pb.StepRequest(
             agent_id=self.agent_id, use_previous_policy=use_previous_policy, steps=steps))
-        return _state(response.state)
+        return state_from_message(response.state)
 
     def reset(self) -> State:
         """Resets the plant to its home keyframe and clears the plan."""
-        return _state(self._call("Reset", pb.ResetRequest(agent_id=self.agent_id)).state)
+        request = pb.ResetRequest(agent_id=self.agent_id)
+        return state_from_message(self._call("Reset", request).state)
 
     # -- cost configuration ---------------------------------------------------------------------
 
@@ -548,7 +514,7 @@ class Agent(contextlib.AbstractContextManager):
         mocap = {n: pb.Pose(pos=list(pos or []), quat=list(quat or []))
                  for n, (pos, quat) in poses.items()}
         response = self._call("Update", pb.UpdateRequest(agent_id=self.agent_id, mocap=mocap))
-        return _state(response.state)
+        return state_from_message(response.state)
 
     def update(self, *, state: State | None = None, cost_weights=None, parameters=None,
                mode: str | None = None, mocap=None) -> State:
@@ -562,7 +528,7 @@ class Agent(contextlib.AbstractContextManager):
             request.mode = mode
         for n, (pos, quat) in (mocap or {}).items():
             request.mocap[n].CopyFrom(pb.Pose(pos=list(pos or []), quat=list(quat or [])))
-        return _state(self._call("Update", request).state)
+        return state_from_message(self._call("Update", request).state)
 
     # -- planner control ------------------------------------------------------------------------
 
@@ -589,5 +555,5 @@ class Agent(contextlib.AbstractContextManager):
 
     def planner_stats(self) -> PlannerStats:
         """Statistics of the last iteration, and the background planning rate."""
-        return _stats(self._call("GetPlannerStats",
-                                 pb.GetPlannerStatsRequest(agent_id=self.agent_id)).stats)
+        request = pb.GetPlannerStatsRequest(agent_id=self.agent_id)
+        return stats_from_message(self._call("GetPlannerStats", request).stats)

@@ -27,8 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
-from recede.protocol.messages import array, policy_from_message
-from recede.protocol.state import State
+from recede.protocol.messages import (
+    array,
+    policy_from_message,
+    state_fields_message,
+    state_from_message,
+    stats_from_message,
+)
 from recede.protocol.streams import INPUT_STATE, OUTPUT_STREAMS, ROOT, encoding_of, stream_of
 from recede.protocol.zenoh_config import client_config, open_session
 from recede.v1 import agent_pb2 as pb
@@ -131,20 +136,6 @@ class Status:
     key: str
 
 
-def _state(message: pb.State) -> State:
-    return State(
-        time=message.time, qpos=np.asarray(message.qpos), qvel=np.asarray(message.qvel),
-        act=np.asarray(message.act), mocap_pos=np.asarray(message.mocap_pos).reshape(-1, 3),
-        mocap_quat=np.asarray(message.mocap_quat).reshape(-1, 4),
-        userdata=np.asarray(message.userdata))
-
-
-def _stats(message: pb.PlannerStats):
-    from recede.client.agent import _stats as stats
-
-    return stats(message)
-
-
 def decode(stream: str, payload: bytes):
     """Decodes one stream's payload into its dataclass.
 
@@ -161,7 +152,7 @@ def decode(stream: str, payload: bytes):
         KeyError: an unknown stream.
     """
     if stream in ("state", INPUT_STATE):
-        return _state(pb.State.FromString(payload))
+        return state_from_message(pb.State.FromString(payload))
     if stream == "action":
         m = spb.ActionSample.FromString(payload)
         return ActionSample(m.time, np.asarray(m.action), m.sequence, m.iteration)
@@ -179,7 +170,7 @@ def decode(stream: str, payload: bytes):
         return Costs(m.iteration, tuple(m.terms), np.asarray(m.weights), array(m.term_values),
                      array(m.stage_costs), m.total_return, m.total)
     if stream == "stats":
-        return _stats(pb.PlannerStats.FromString(payload))
+        return stats_from_message(pb.PlannerStats.FromString(payload))
     if stream == "status":
         m = spb.Status.FromString(payload)
         return Status(spb.Status.Level.Name(m.level), m.message, m.key)
@@ -340,7 +331,7 @@ class Streams(contextlib.AbstractContextManager):
                 arrays are flattened).
         """
         if state is None:
-            state = state_message(**fields)
+            state = state_fields_message(**fields)
         self._input(agent).put(state if isinstance(state, bytes) else state.SerializeToString())
 
     def _input(self, agent: str):
@@ -424,12 +415,3 @@ def secure_client_config(config, *, tls_ca: str | Path | None = None, user: str 
         config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
         config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     return config
-
-
-def state_message(time: float | None = None, **arrays) -> pb.State:
-    """A ``recede.v1.State`` from a time and arrays (``qpos``, ``qvel``, ``act``, ...)."""
-    message = pb.State(**{k: np.asarray(v, dtype=float).ravel().tolist()
-                          for k, v in arrays.items() if v is not None})
-    if time is not None:
-        message.time = float(time)
-    return message

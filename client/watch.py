@@ -8,16 +8,13 @@ and vanish with their liveliness tokens. On a terminal the view redraws in place
 
 from __future__ import annotations
 
-import argparse
-import sys
 import threading
 import time as _time
 from collections import defaultdict
-from pathlib import Path
 
-from recede.client.stream import Received, Streams
+from recede.client.stream import Received
 from recede.protocol.secrets import read_secret
-from recede.protocol.streams import OUTPUT_STREAMS, ROOT
+from recede.protocol.streams import ROOT
 
 
 def summary(stream: str, message) -> str:
@@ -116,63 +113,3 @@ def zenoh_password(path: str | None) -> str | None:
         ValueError: the file cannot be read or is empty.
     """
     return read_secret(path, "--zenoh-password-file", PASSWORD_ENV)
-
-
-def watch(args: argparse.Namespace) -> int:
-    """Runs ``recede watch`` (see ``recede watch --help``)."""
-    streams = tuple(args.key) or OUTPUT_STREAMS
-    unknown = [s for s in streams if s not in OUTPUT_STREAMS]
-    if unknown:
-        print(f"recede watch: unknown stream(s) {', '.join(unknown)}; streams: "
-              f"{', '.join(OUTPUT_STREAMS)}", file=sys.stderr)
-        return 2
-    if not args.interval > 0:
-        print("recede watch: --interval must be > 0", file=sys.stderr)
-        return 2
-    try:
-        password = zenoh_password(getattr(args, "zenoh_password_file", None))
-    except ValueError as e:
-        print(f"recede watch: {e}", file=sys.stderr)
-        return 2
-    user = getattr(args, "zenoh_user", None)
-    if (user is None) != (password is None):
-        print("recede watch: --zenoh-user needs a password (--zenoh-password-file or "
-              f"${PASSWORD_ENV}), and a password needs --zenoh-user", file=sys.stderr)
-        return 2
-    tls_ca = getattr(args, "tls_ca", None)
-    if tls_ca is not None and not Path(tls_ca).is_file():
-        print(f"recede watch: --tls-ca: no such file: {tls_ca}", file=sys.stderr)
-        return 2
-    board = Board()
-    tty = sys.stdout.isatty()
-    with Streams(args.connect, config_file=args.zenoh_config, server=args.server,
-                 tls_ca=tls_ca, user=user, password=password) as session:
-        for stream in streams:
-            session.subscribe(args.agent, stream, callback=board.on_sample)
-        # "recede/<server>/**" matches the server's own token and its agents' tokens.
-        liveliness = session.session.liveliness().declare_subscriber(
-            f"{ROOT}/{args.server}/**", board.on_liveliness, history=True)
-        start = last = _time.perf_counter()
-        previous: dict = {}
-        lines_drawn = 0
-        try:
-            while True:
-                wait = args.interval
-                if args.duration is not None:
-                    wait = min(wait, max(0.0, start + args.duration - _time.perf_counter()))
-                _time.sleep(wait)
-                now = _time.perf_counter()
-                view, previous = board.render(streams, now - last, previous)
-                last = now
-                if tty and lines_drawn:
-                    sys.stdout.write(f"\x1b[{lines_drawn}F\x1b[J")
-                sys.stdout.write(view + "\n" + ("" if tty else "\n"))
-                sys.stdout.flush()
-                lines_drawn = view.count("\n") + 1
-                if args.duration is not None and now - start >= args.duration:
-                    break
-        except KeyboardInterrupt:
-            pass
-        finally:
-            liveliness.undeclare()
-    return 0

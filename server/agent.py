@@ -2,4 +2,4 @@
 
 from recede.server import _deprecated
 
-_deprecated.moved(globals(), "recede.server.engine.agent")
+_deprecated.moved(globals(), "recede.server.engine.agent", "recede.protocol.home")

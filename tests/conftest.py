@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 
 import numpy as np
 import pytest
 
-from recede.server.engine.planners import settings_by_prefix
+# Before anything starts gRPC in this process: its fork handlers can kill a child that
+# subprocess forks while a channel or server is open (grpc/grpc#43055), and the tests fork
+# ffmpeg and recede processes beside in-process servers (recede's own processes do the same:
+# recede.client.channel.without_fork_handlers).
+os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "false")
+
+from recede.server.engine.planners import settings_by_prefix  # noqa: E402
 from recede.server.engine.spec import load_mjcf, parse_task_spec
 from recede.server.engine.task import Task
 
@@ -135,3 +142,11 @@ def pytest_configure(config):
     from recede.server.engine.mujoco_log import route_mujoco_warnings
 
     route_mujoco_warnings()
+
+
+def policy_message(policy, iteration: int = 0, published: float = 0.0):
+    """The ``recede.v1.Policy`` message of a policy, as the adapters send it (parsed back)."""
+    from recede.protocol.messages import policy_bytes
+    from recede.v1 import agent_pb2 as pb
+
+    return pb.Policy.FromString(policy_bytes(policy, iteration, published))

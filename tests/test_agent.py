@@ -115,7 +115,7 @@ def test_feedback_averaging_simulates_without_changing_state(agent):
         def actions(self, times):
             return np.zeros((len(times), 2))
 
-    agent.planner._policy = Feedback()
+    agent.planner._adopt(Feedback())
     before = agent.state
     averaged = agent.get_action(averaging_duration=0.05)
     _same_state(agent.state, before)
@@ -805,7 +805,7 @@ class _StubPolicy:
 @pytest.mark.parametrize("uses_state", [True, False])
 def test_step_passes_the_state_only_to_feedback_policies(agent, uses_state):
     stub = _StubPolicy(uses_state)
-    agent.planner._policy = stub
+    agent.planner._adopt(stub)
     agent.set_state(time=0.1, qpos=[0.2, 0.0])
     before = agent.state
     agent.step()
@@ -819,7 +819,7 @@ def test_step_passes_the_state_only_to_feedback_policies(agent, uses_state):
 
 def test_feedback_averaging_is_the_exact_closed_loop_mean(agent):
     stub = _StubPolicy(True)
-    agent.planner._policy = stub
+    agent.planner._adopt(stub)
     start = agent.set_state(time=0.1, qpos=[0.2, 0.0])
     steps = 5
     data = mujoco.MjData(agent.model)

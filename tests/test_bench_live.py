@@ -80,7 +80,7 @@ def test_the_section_has_both_rows_and_the_verdicts(first_run):
     assert text.startswith("# Benchmarks\n\nintro\n")
     body = text.split(live.BEGIN, 1)[1].split(live.END, 1)[0]
     assert "(new)" not in body  # a full run keeps nothing
-    rows = live.section_rows(first_run.md)
+    rows = live.REPORT.section_rows(first_run.md)
     assert sorted(rows) == [("particle", "grpc"), ("particle", "zenoh")]
     for r in first_run.data["runs"]:
         cells = rows[(r["task"], r["transport"])]["cells"]
@@ -90,13 +90,13 @@ def test_the_section_has_both_rows_and_the_verdicts(first_run):
 
 
 def test_a_run_that_fails_exits_1_and_keeps_the_other_rows(first_run, capsys):
-    before = live.section_rows(first_run.md)[("particle", "zenoh")]
+    before = live.REPORT.section_rows(first_run.md)[("particle", "zenoh")]
     code = main(["bench", "live", "--tasks", "particle", "--transport", "grpc", "--duration",
                  str(TOO_SHORT_S), "--output", str(first_run.md), "--json", str(first_run.js)])
     assert code == 1
     out = capsys.readouterr()
     assert "failed: particle (grpc)" in out.err
-    rows = live.section_rows(first_run.md)
+    rows = live.REPORT.section_rows(first_run.md)
     assert rows[("particle", "zenoh")]["cells"] == before["cells"]
     assert rows[("particle", "grpc")]["cells"][-1] == "**no**"
     body = first_run.md.read_text().split(live.BEGIN, 1)[1]

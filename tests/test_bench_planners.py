@@ -22,11 +22,11 @@ def test_the_table_has_a_row_per_task_and_planner(tmp_path, capsys):
     assert "kept text" in text and "## Planners x tasks in closed loop" in text
     assert "once per seed (2 seeds, 0-1)" in text
     rows = [line for line in text.splitlines() if line.startswith("| particle |")]
-    assert [r.split("|")[2].strip() for r in rows] == ["sampling", "mppi"]
+    assert [r.split("|")[2].strip() for r in rows] == ["mppi", "sampling"]  # by planner name
     assert [r.split("|")[3:5] for r in rows] == [[" yes ", " **0/2** "]] * 2
     pairs = json.loads(results.read_text())["runs"]
-    assert [(r["task"], r["planner"]) for r in pairs] == [("particle", "sampling"),
-                                                          ("particle", "mppi")]
+    assert [(r["task"], r["planner"]) for r in pairs] == [("particle", "mppi"),
+                                                          ("particle", "sampling")]
     for r in pairs:
         assert (r["seeds"], r["successes"], r["held"]) == ([0, 1], 0, False)
         assert r["final_cost_min"] <= r["final_cost"] <= r["final_cost_max"]
@@ -36,10 +36,19 @@ def test_the_table_has_a_row_per_task_and_planner(tmp_path, capsys):
             assert abs(run["realtime_factor"] - run["sim_time"] / run["wall_time"]) < 1e-9
         # Seed 1 starts elsewhere, and plans with other noise: another trajectory.
         assert r["runs"][0]["final_cost"] != r["runs"][1]["final_cost"]
-    # A second run replaces the section instead of adding another.
+    # A second run of one pair replaces the section instead of adding another, redoes its row
+    # (marked new) and keeps the other pair's, as written, with the date it ran on.
+    first = {r.split("|")[2].strip(): r for r in rows}
     main(["bench", "planners", "--tasks", "particle", "--planners", "mppi", "--duration", "0.3",
           "--output", str(output), "--json", ""])
-    assert output.read_text().count("## Planners x tasks") == 1
+    text = output.read_text()
+    assert text.count("## Planners x tasks") == 1
+    rows = [line for line in text.splitlines() if line.startswith("| particle |")]
+    assert [r.split("|")[2].strip() for r in rows] == ["mppi", "sampling"]
+    assert rows[0].rstrip(" |").endswith("(new)") and "(new)" not in rows[1]
+    assert rows[1] == first["sampling"]
+    assert "- particle (sampling): " in text and "- particle (mppi): " in text
+    assert "others are kept from earlier runs" in text
 
 
 def test_unknown_names_are_usage_errors(capsys):

@@ -329,7 +329,9 @@ def test_a_creation_whose_client_left_leaves_no_agent(server, stub):
         return {a.agent_id for a in stub.ListAgents(pb.ListAgentsRequest(),
                                                     timeout=TIMEOUT).agents} - before
 
-    wait_until(lambda: held() == set(got), TIMEOUT, "the abandoned agents to go")
-    assert server.service._creating == 0
+    # Abandoned creations may still be building (one task import at a time): wait for them all
+    # to finish, then no agent but the delivered ones may be left.
+    wait_until(lambda: server.service._creating == 0 and held() == set(got), TIMEOUT,
+               "the abandoned creations to finish and their agents to go")
     for agent_id in got:
         stub.CloseAgent(pb.CloseAgentRequest(agent_id=agent_id), timeout=TIMEOUT)

@@ -175,9 +175,9 @@ def test_remote_closed_loop_demo(address, tmp_path, capsys, background):
 def test_remote_summary_reports_what_the_server_ran(address, background, policy):
     # A remote run's summary counts the server's iterations (its PlannerStats before and after)
     # and the plant's gRPC calls, not the iterations asked for.
-    from recede.client.loop import RemotePlant
     from recede.server.engine.registry import load_task
     from recede.server.tools.demo import format_report, run_closed_loop
+    from recede.server.tools.plants.grpc_plant import RemotePlant
 
     with Agent("cartpole", server_address=address, seed=1) as client:
         client.planner_step(3)  # iterations before the run are not the run's
@@ -319,9 +319,9 @@ def test_a_plant_evaluating_the_policy_acts_as_one_asking_every_step(address, pl
     # Synchronous planning, one physics step per control step: the policy the plant fetches
     # after each PlannerStep is the one GetAction evaluates, at the state just sent, so both
     # plants follow the same trajectory.
-    from recede.client.loop import RemotePlant
     from recede.server.engine.registry import load_task
     from recede.server.tools.demo import run_closed_loop
+    from recede.server.tools.plants.grpc_plant import RemotePlant
 
     logs = {}
     for policy in (True, False):
@@ -341,8 +341,8 @@ def test_a_plant_evaluating_the_policy_acts_as_one_asking_every_step(address, pl
 def test_a_plant_feeds_its_own_state_back_between_control_steps(address):
     # Between control steps (the server knows only the state sent at the last one) the plant's
     # feedback policy acts on the plant's own state, which GetAction cannot see.
-    from recede.client.loop import RemotePlant
     from recede.server.engine.registry import load_task
+    from recede.server.tools.plants.grpc_plant import RemotePlant
 
     with Agent("particle", server_address=address, planner="ilqg", seed=3) as client:
         plant = RemotePlant(client, load_task("particle"))

@@ -20,7 +20,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Old path -> the modules that replace it, the main one first (CHANGELOG.md lists the same).
 MOVED = {
-    "recede.server.agent": ("recede.server.engine.agent",),
+    "recede.client.bridge": ("recede.server.tools.plants.zenoh_plant",),
+    "recede.client.loop": ("recede.server.tools.plants.grpc_plant",),
+    "recede.server.agent": ("recede.server.engine.agent", "recede.protocol.home"),
     "recede.server.cli": ("recede.server.tools.cli",),
     "recede.server.conformance": ("recede.server.tools.conformance",),
     "recede.server.cost": ("recede.server.engine.cost",),
@@ -58,7 +60,7 @@ MOVED = {
 ELSEWHERE = {
     "recede.server.agent": {"AgentListener": "recede.server.engine.listeners",
                             "BACKGROUND_RESERVED_CPUS": "recede.server.engine.background",
-                            "HOME_KEYFRAME": "recede.server.engine.agent"},
+                            "HOME_KEYFRAME": "recede.protocol.home"},
     "recede.server.planners.ilqg": {"FeedbackPolicy": "recede.protocol.policy",
                                     "feedback": "recede.protocol.policy"},
     "recede.server.spline": {"Interpolation": "recede.protocol.policy",
@@ -99,7 +101,8 @@ def _star(module: str) -> dict:
 
 
 def _shim_file(old: str) -> Path:
-    path = ROOT / "server" / old.removeprefix("recede.server.").replace(".", "/")
+    package, _, rest = old.removeprefix("recede.").partition(".")
+    path = ROOT / package / rest.replace(".", "/")
     return path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
 
 
@@ -189,7 +192,8 @@ def test_no_code_of_the_project_imports_an_old_path():
 
 
 def test_every_shim_is_one_call_and_listed_here():
-    shims = {p for p in (ROOT / "server").rglob("*.py") if "_deprecated.moved(" in p.read_text()}
+    shims = {p for folder in ("server", "client") for p in (ROOT / folder).rglob("*.py")
+             if "_deprecated.moved(" in p.read_text()}
     assert shims == {_shim_file(old) for old in MOVED}
     for old, new in MOVED.items():
         body = ast.parse(_shim_file(old).read_text()).body

@@ -8,20 +8,30 @@ from conftest import make_task, point_xml
 
 from recede.server.engine.agent import Agent
 from recede.server.engine.cost import evaluate
-from recede.server.engine.derivatives import return_gradient
+from recede.server.engine.derivatives import return_gradient, return_hessian
 
 # Centred differences of J in the node values (step 1e-5) against W^T dJ/du from centred
 # mjd_transitionFD: both are accurate to ~1e-8 of the gradient's scale on the point mass.
 _GRAD_TOL = 1e-5
 
 
-def test_node_gradient_is_exact():
+def _exact_point(seed: int):
+    """A gradient planner on the point mass with centred derivatives, and random nodes in it.
+
+    Returns:
+        ``(planner, start, config, theta)``: ``theta`` ``(S, 2)`` uniform in [-0.5, 0.5].
+    """
     agent = Agent(make_task(point_xml()), planner="gradient",
                   settings={"gradient_fd_centered": 1, "gradient_representation": 2})
     planner = agent.planner
-    p, start, config = planner.problem, agent.state, agent.config
-    rng = np.random.default_rng(0)
-    theta = rng.uniform(-0.5, 0.5, size=(planner.settings.spline_points, 2))
+    theta = np.random.default_rng(seed).uniform(-0.5, 0.5,
+                                                size=(planner.settings.spline_points, 2))
+    return planner, agent.state, agent.config, theta
+
+
+def test_node_gradient_is_exact():
+    planner, start, config, theta = _exact_point(0)
+    p = planner.problem
 
     def returns(values):
         rollout, failed = p.engine.rollout(start, planner.knots.actions(values))
@@ -79,20 +89,45 @@ def test_a_node_held_at_its_bound_does_not_stall_the_others():
     assert actions[:, 1].max() > 0.2  # of uy's range [-2, 2]; ~0.01 without the projection
 
 
-def test_each_actuator_is_also_searched_along_its_own_direction():
-    agent = Agent(make_task(point_xml()), planner="gradient")
-    planner = agent.planner
-    theta = np.zeros((planner.settings.spline_points, 2))
-    grad = np.zeros_like(theta)
-    grad[:, 0] = np.linspace(1.0, 2.0, len(theta))  # ux: range [-1, 1]; uy: no gradient
-    values = planner._actuator_candidates(theta, grad, np.array([1.0, 2.0]))
-    steps = 10.0 ** (-0.5 * np.arange(4))  # the default actuator_steps = 4
-    assert values.shape == (4,) + theta.shape  # uy, with a zero gradient, gets none
-    np.testing.assert_array_equal(values[..., 1], 0.0)  # only ux's nodes move
-    # Down the gradient, the largest entry by the step size in half ranges (1 for ux).
-    np.testing.assert_allclose(values[..., 0], -steps[:, None] * grad[None, :, 0] / 2.0)
-    # With actuator_steps = 0 the batch is the full direction's steps alone (MJPC's).
-    mjpc = Agent(make_task(point_xml()), planner="gradient",
-                 settings={"gradient_actuator_steps": 0})
-    assert mjpc.planner_step().rollouts == 1 + mjpc.planner.settings.trajectories
-    assert agent.planner_step().rollouts == 1 + planner.settings.trajectories + 2 * 4
+# Centred differences of the exact gradient (step 1e-5) against the Gauss-Newton Hessian: on the
+# point mass (linear dynamics, quadratic norms) the two agree to ~3e-5 of the Hessian's scale.
+_HESSIAN_TOL = 1e-3
+
+
+def test_return_hessian_matches_finite_differences_of_the_gradient():
+    planner, start, config, theta = _exact_point(1)
+    p = planner.problem
+
+    def gradient_and_hessian(values):
+        rollout, _ = p.engine.rollout(start, planner.knots.actions(values[None]))
+        d = planner.derivatives.compute(rollout.row(0), config)
+        grad = (planner.knots.matrix.T @ return_gradient(d)[0]).reshape(-1)
+        return grad.copy(), return_hessian(d, planner.knots.matrix)
+
+    _, H = gradient_and_hessian(theta)
+    step = 1e-5
+    fd = np.empty_like(H)
+    for k in range(theta.size):
+        plus, minus = theta.copy(), theta.copy()
+        plus.flat[k] += step
+        minus.flat[k] -= step
+        fd[:, k] = (gradient_and_hessian(plus)[0] - gradient_and_hessian(minus)[0]) / (2 * step)
+    np.testing.assert_allclose(H, H.T)
+    np.testing.assert_allclose(H, fd, atol=_HESSIAN_TOL * np.abs(fd).max())
+
+
+def test_gauss_newton_steps_reach_the_optimum_that_steepest_descent_creeps_to():
+    # uy's gear 0.2 makes its cost 25x flatter than ux's: the scaled gradient step, set by ux,
+    # leaves uy short (the panda's shoulder and wrist in small). With the Levenberg-Marquardt
+    # candidates the second iteration is at the spline's optimum; without, 1e-3 off it.
+    xml = point_xml().replace('<motor name="uy" joint="y" ctrlrange="-2 2"/>',
+                              '<motor name="uy" joint="y" gear="0.2" ctrlrange="-2 2"/>')
+    newton = Agent(make_task(xml), planner="gradient")
+    returns = [newton.planner_step().best_return for _ in range(30)]
+    optimum = returns[-1]
+    assert returns[1] == pytest.approx(optimum, rel=1e-6)
+    steepest = Agent(make_task(xml), planner="gradient", settings={"gradient_newton_steps": 0})
+    plain = [steepest.planner_step().best_return for _ in range(2)]
+    assert plain[1] > optimum * (1 + 1e-4)
+    assert steepest.planner_step().rollouts == 1 + steepest.planner.settings.trajectories
+    assert newton.planner_step().rollouts == 1 + newton.planner.settings.trajectories + 6

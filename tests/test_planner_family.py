@@ -7,6 +7,8 @@ for every registered planner.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 from conftest import make_task, point_xml
@@ -15,7 +17,12 @@ from recede.protocol.policy import SplinePolicy
 from recede.server.engine.agent import Agent
 from recede.server.engine.errors import InvalidArgumentError, OutOfRangeError
 from recede.server.engine.limits import MAX_ROLLOUT_STEPS
-from recede.server.engine.planners import PLANNERS, SamplingBasedPlanner, documented_settings
+from recede.server.engine.planners import (
+    PLANNERS,
+    IterationStats,
+    SamplingBasedPlanner,
+    documented_settings,
+)
 from recede.server.engine.planners.cross_entropy import CrossEntropySettings
 from recede.server.engine.planners.mppi import mppi_weights
 from recede.server.engine.planners.sample_gradient import nes_utilities
@@ -43,7 +50,7 @@ def test_the_published_trajectory_is_the_published_plans(planner):
     # plans: a zero-order hold switches at node times, where the knot times' rounding decides.)
     cls = PLANNERS[planner]
     owner = next(p for p in (cls.prefix, *cls.shared_prefixes)
-                 if f"{p}_representation" in {n for n, _, _ in documented_settings(cls)})
+                 if f"{p}_representation" in {d.name for d in documented_settings(cls)})
     agent = _agent(planner, **{f"{owner}_representation": 2})
     for _ in range(4):
         agent.planner_step()
@@ -118,6 +125,23 @@ def test_the_work_bound_counts_the_new_plans_rollout():
         _agent("mppi", **settings, mppi_trajectories=fits + 1)
     assert PLANNERS["sample_gradient"].candidates(PLANNERS["sample_gradient"].settings_type(
         samples=7, trajectories=3)) == 7
+
+
+def test_the_work_bound_counts_every_robust_copy():
+    # K copies: each of the N candidates (and the averaged plan) runs K times, at the boundary.
+    settings = {"agent_horizon": 5.11, "agent_timestep": 0.01, "robust_mass": [0.9, 1.1]}
+    K = 4
+    fits = MAX_ROLLOUT_STEPS // 512 // K - 1  # (N + 1) K rollouts of 512 knots
+    _agent("mppi", **settings, robust_repetitions=K, mppi_trajectories=fits).close()
+    with pytest.raises(OutOfRangeError, match=f"{(fits + 2) * K} candidates x 512 knots"):
+        _agent("mppi", **settings, robust_repetitions=K, mppi_trajectories=fits + 1)
+    # Robust sampling: N candidates, and its n re-ranked ones on its K copies.
+    cls = PLANNERS["robust_sampling"]
+    from recede.server.engine.planners.sampling import SamplingSettings
+
+    robust = cls.settings_type(repetitions=3, candidates=5, sampling=SamplingSettings(
+        trajectories=20))
+    assert cls.candidates(robust) == 20 + 5 * 3
 
 
 # -- cross entropy --------------------------------------------------------------------------------
@@ -322,8 +346,8 @@ def _sliding(representation, points):
 
 def _set_plan(planner, times, values):
     p = planner.problem
-    planner._policy = SplinePolicy(times, values, planner.settings.representation,
-                                   p.ctrl_lower, p.ctrl_upper)
+    planner._adopt(SplinePolicy(times, values, planner.settings.representation,
+                                p.ctrl_lower, p.ctrl_upper))
 
 
 def test_sliding_plan_from_no_plan_starts_with_a_zero_node():
@@ -414,13 +438,13 @@ def test_ilqs_fits_ilqgs_actions_onto_samplings_spline():
     planner, p = agent.planner, agent.planner.problem
     nodes = agent.state.time + planner.sampling._knots.node_offsets
     values = np.random.default_rng(7).uniform(-0.5, 0.5, (len(nodes), 2))
-    planner.ilqg._policy = SplinePolicy(nodes, values, 2, p.ctrl_lower, p.ctrl_upper)
+    planner.ilqg._adopt(SplinePolicy(nodes, values, 2, p.ctrl_lower, p.ctrl_upper))
     planner._ilqg_as_spline(agent.state, agent.config)
     np.testing.assert_allclose(planner.sampling.policy.values, values, atol=1e-9)
     times = agent.state.time + np.arange(p.horizon_steps) * p.timestep
     wiggle = SplinePolicy(times, 0.3 * np.sin(7 * times)[:, None] * [1, 1], 1, p.ctrl_lower,
                           p.ctrl_upper)
-    planner.ilqg._policy = wiggle
+    planner.ilqg._adopt(wiggle)
     planner._ilqg_as_spline(agent.state, agent.config)
     M, u = planner.sampling._knots.matrix, wiggle.actions(times[:-1])
     theta = planner.sampling.policy.values
@@ -456,6 +480,51 @@ def test_ilqs_previous_policy_in_all_four_switches():
             agent.step()
     assert set(seen) == {("sampling", "sampling"), ("sampling", "ilqg"), ("ilqg", "ilqg"),
                          ("ilqg", "sampling")}, seen
+
+
+def _scripted(inner, best: float, nominal: float, winner: int, publish: bool):
+    """Makes ``inner.optimize`` report the given returns (publishing a fresh copy of its plan)."""
+    def optimize(start, config):
+        if publish:
+            inner._publish(copy.copy(inner.policy), None, None)
+        return IterationStats(iteration=1, best_return=best, nominal_return=nominal,
+                              improvement=max(nominal - best, 0.0), winner=winner, failed=0,
+                              rollouts=1, rollout_seconds=0.0, total_seconds=0.0, phases={})
+    inner.optimize = optimize
+
+
+@pytest.mark.parametrize(("sampling", "ilqg", "active"), [
+    # (sampling's best, nominal, winner), (iLQG's best, nominal): which planner ends active.
+    ((0.9, 1.0, 2), (0.5, 1.0), "sampling"),  # a noisy candidate beat the nominal: sampling
+    ((1.0, 1.0, 2), (0.5, 1.0), "ilqg"),      # a tie is no improvement: iLQG runs, and wins
+    ((0.9, 1.0, 0), (0.5, 1.0), "ilqg"),      # the nominal won: iLQG runs
+    ((1.0, 1.0, 0), (1.0, 1.0), "sampling"),  # iLQG tying sampling's best does not switch
+    ((1.0, 1.0, 0), (0.999, 1.0), "ilqg"),    # beating it does
+])
+def test_ilqs_switches_from_sampling_at_its_boundaries(sampling, ilqg, active):
+    agent = _agent("ilqs")
+    planner = agent.planner
+    assert planner.active == "sampling"
+    _scripted(planner.sampling, *sampling, publish=True)
+    _scripted(planner.ilqg, *ilqg, 0, publish=True)
+    agent.planner_step()
+    assert planner.active == active
+    inner = planner.sampling if active == "sampling" else planner.ilqg
+    assert planner.policy is inner.policy  # the active planner's policy is the published one
+
+
+def test_ilqs_keeps_ilqg_active_unless_it_fails_to_improve_its_own_nominal():
+    agent = _agent("ilqs")
+    planner = agent.planner
+    planner.active = "ilqg"
+    planner._ilqg_as_spline = lambda start, config: 1.0  # the reference: iLQG's plan as a spline
+    _scripted(planner.sampling, 1.0, 1.0, 0, publish=True)  # sampling no better
+    _scripted(planner.ilqg, 0.8, 0.9, 0, publish=True)
+    agent.planner_step()
+    assert planner.active == "ilqg"
+    _scripted(planner.sampling, 0.7, 1.0, 3, publish=True)  # a noisy candidate beats 1.0
+    agent.planner_step()
+    assert planner.active == "sampling"
 
 
 # -- MJPC's particle test: from rest, horizon 2.5 s at 0.1 s -------------------------------------
@@ -568,5 +637,36 @@ def test_shared_settings_are_reported_where_settings_are_listed():
     with Agent("cartpole", planner="ilqs", settings={"sampling_trajectories": 7}) as agent:
         listed = agent.planner_settings()
     assert listed["sampling_trajectories"] == (7.0,) and "ilqg_num_rollouts" in listed
-    names = {name for name, _, _ in documented_settings(PLANNERS["ilqs"])}
+    names = {d.name for d in documented_settings(PLANNERS["ilqs"])}
     assert {"sampling_trajectories", "ilqg_num_rollouts"} <= names
+
+
+@pytest.mark.parametrize(("trajectories", "n_elite", "elites"), [
+    (10, 0, 2),    # max(10 // 10, 2)
+    (19, 0, 2),    # 19 // 10 = 1: at least 2
+    (20, 0, 2),
+    (30, 0, 3),
+    (2, 0, 2),     # as many as the candidates
+    (10, 4, 4),    # given
+    (10, 11, 10),  # at most N
+    (3, 5, 3),
+])
+def test_the_elite_count_at_its_boundaries(trajectories, n_elite, elites):
+    assert CrossEntropySettings(trajectories=trajectories, n_elite=n_elite).elites == elites
+
+
+def test_a_kept_policy_keeps_the_stamp_of_the_iteration_that_published_it():
+    # An iteration that publishes nothing (iLQS when neither part improved) leaves the record
+    # as it was: the policy streams and GetPolicy then report the publishing iteration and
+    # time, not the later iteration's.
+    agent = _agent("ilqs")
+    planner = agent.planner
+    _scripted(planner.sampling, 0.9, 1.0, 2, publish=True)
+    agent.planner_step()
+    first = agent.stamped_policy()
+    assert first.iteration == 1 and first.published > 0
+    _scripted(planner.sampling, 1.0, 1.0, 0, publish=False)
+    _scripted(planner.ilqg, 1.0, 1.0, 0, publish=False)
+    stats = agent.planner_step()
+    assert stats.iteration == 2
+    assert agent.stamped_policy() is first

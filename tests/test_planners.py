@@ -287,7 +287,7 @@ def test_candidate_traces_are_the_last_iterations_rollouts(planner):
 # Rollouts of a first iteration (from the initial open-loop plan).
 ROLLOUTS = {
     "sampling": lambda s: s.trajectories,
-    "gradient": lambda s: 1 + s.trajectories + 2 * s.actuator_steps,  # and the 2 actuators' own
+    "gradient": lambda s: 1 + s.trajectories + s.newton_steps,  # and the Gauss-Newton steps
     "ilqg": lambda s: 1 + s.num_rollouts,
     # The averaging planners roll their new plan out once more.
     "cross_entropy": lambda s: s.trajectories + 1,
@@ -415,7 +415,7 @@ def test_gradient_step_moves_a_node_by_half_its_range():
     xml = point_xml().replace('<key name="home" qpos="0.05 -0.05"/>',
                               '<key name="home" qpos="0.05 -0.05" ctrl="-0.5 -1"/>')
     agent = Agent(make_task(xml), planner="gradient", nthread=0,
-                  settings={"gradient_trajectories": 2, "gradient_actuator_steps": 0})
+                  settings={"gradient_trajectories": 2, "gradient_newton_steps": 0})
     stats = agent.planner_step()
     assert stats.winner == 0  # the full step improved on the initial plan
     change = agent.planner.policy.values - np.array([-0.5, -1.0])

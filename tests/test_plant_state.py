@@ -1,14 +1,14 @@
 """One owner for task state: the server's transition moves goals and resets, every plant adopts.
 
-A remote plant (:class:`recede.client.loop.RemotePlant` over gRPC, per control step, in the
-background, in real time; :class:`recede.client.bridge.ZenohPlant` waiting or in real time) owns
+A remote plant (``RemotePlant`` over gRPC, per control step, in the background, in real time;
+``ZenohPlant`` waiting or in real time; both in :mod:`recede.server.tools.plants`) owns
 its physics and sends only that; the server owns the task state (mocap, userdata) and its
 transition's changes, goals and resets, must reach the plant and never be undone by it.
 
 For every built-in task with a transition, a recipe puts the plant's physics where the transition
 fires (at the goal, or dropped); the plant then steps in each mode until the change arrives. A
 test-only task whose transition counts every state it sees shows that answers are adopted in
-order, and :class:`~recede.client.loop.Answers` is checked on its own for stale answers.
+order, and ``Answers`` is checked on its own for stale answers.
 
 The server runs in this process (gRPC and Zenoh on loopback only), so the test-only task is
 registered once for both ends. Every wait is bounded by a deadline, never a bare sleep.
@@ -27,14 +27,14 @@ import pytest
 from conftest import point_xml
 
 from recede.client import Agent as RemoteAgent
-from recede.client.bridge import ZenohPlant
-from recede.client.loop import TASK_FIELDS, Answers, RemotePlant
 from recede.protocol.state import State
 from recede.protocol.zenoh_config import free_loopback_port, loopback_config
 from recede.server import task_definitions
 from recede.server.engine import registry
 from recede.server.engine.task import Task
 from recede.server.tools.demo import run_closed_loop
+from recede.server.tools.plants.grpc_plant import TASK_FIELDS, Answers, RemotePlant
+from recede.server.tools.plants.zenoh_plant import ZenohPlant
 from recede.server.tools.serve import create_server
 
 # Deadline for a change to reach the plant (s of wall time): a hang guard on a loaded 2-core
@@ -458,3 +458,16 @@ def test_particle_reaches_goals_in_real_time(server, mode):
     else:  # SetState and GetPolicy per control step; actions are evaluated at the plant
         steps = round(result.sim_time / result.control_timestep)
         assert remote.round_trips == steps * 2
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_every_plant_is_what_the_closed_loop_drives(server, mode):
+    # The Plant protocol is the seam run_closed_loop drives: the engine's agent is one, and
+    # each remote plant is a ServedPlant (its summary reports what the server ran).
+    from recede.server.engine.agent import Agent as LocalAgent
+    from recede.server.tools.plants import Plant, ServedPlant
+
+    with LocalAgent("particle", nthread=0) as local:
+        assert isinstance(local, Plant) and not isinstance(local, ServedPlant)
+    with remote_plant(server, "particle", mode) as plant:
+        assert isinstance(plant, ServedPlant)

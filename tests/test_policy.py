@@ -14,7 +14,7 @@ import grpc
 import mujoco
 import numpy as np
 import pytest
-from conftest import make_task, point_xml
+from conftest import make_task, point_xml, policy_message
 from test_derivatives import ARM_XML, ArmTask
 from test_stream import DEADLINE, _wait
 
@@ -42,6 +42,7 @@ DIFFERENCE_TOL = 1e-12
 # Small planning problems: a few iterations take milliseconds.
 _SMALL = {"agent_horizon": 0.2, "sampling_trajectories": 8, "gradient_trajectories": 8,
           "ilqg_num_rollouts": 4}
+
 
 
 def small(planner: str) -> dict:
@@ -162,7 +163,7 @@ def test_feedback_scale_is_part_of_the_policy():
     assert not np.array_equal(half.action(t, state), full.action(t, state))
     np.testing.assert_array_equal(half.action(t), nominal)  # no state: no feedback at any scale
     # The scale travels with the policy.
-    back = messages.policy_from_message(messages.policy_message(half, 4, 12.5))
+    back = messages.policy_from_message(policy_message(half, 4, 12.5))
     assert back.policy.feedback_scale == 0.5
     assert back.action(t, state).tobytes() == half.action(t, state).tobytes()
 
@@ -188,7 +189,7 @@ def test_the_one_time_path_is_the_schedule_bit_for_bit(kind):
 @pytest.mark.parametrize("kind", list(shared.Interpolation))
 def test_a_feedback_policy_survives_its_message_bit_for_bit(kind):
     model, policy = _arm_feedback_policy(1.0, kind)
-    message = pb.Policy.FromString(messages.policy_message(policy, 7, 123.25).SerializeToString())
+    message = pb.Policy.FromString(policy_message(policy, 7, 123.25).SerializeToString())
     assert message.kind == pb.Policy.FEEDBACK and message.interpolation == int(kind)
     assert (message.iteration, message.published, message.feedback_scale) == (7, 123.25, 1.0)
     assert list(message.layout.quaternion_qpos) == [0] and message.layout.nv == model.nv
@@ -212,7 +213,7 @@ def test_a_spline_policy_survives_its_message_bit_for_bit(kind, nodes):
     lo, hi = np.array([-1.0, -2.0]), np.array([1.0, 2.0])
     policy = shared.SplinePolicy(0.1 * np.arange(nodes), rng.uniform(-3, 3, (nodes, 2)), kind,
                                  lo, hi)
-    back = messages.policy_from_message(messages.policy_message(policy))
+    back = messages.policy_from_message(policy_message(policy))
     assert back.kind == "spline" and not back.uses_state and (back.iteration, back.published) == (
         0, 0.0)
     for t in (-1.0, 0.0, 0.05, 0.1, 0.27, 0.4, 9.0):
@@ -267,7 +268,7 @@ def test_a_state_in_any_form_gives_the_same_action():
 ])
 def test_a_message_that_does_not_describe_a_policy_is_refused(change, text):
     _, policy = _arm_feedback_policy()
-    message = messages.policy_message(policy)
+    message = policy_message(policy)
     change(message)
     with pytest.raises(ValueError, match=text):
         messages.policy_from_message(message)
@@ -285,7 +286,7 @@ def test_every_planners_policy_in_process_on_the_arm(planner):
     agent = Agent(make_task(ARM_XML, ArmTask), planner=planner, settings=small(planner), nthread=0)
     try:
         agent.planner_step(3)
-        policy = messages.policy_from_message(messages.policy_message(agent.planner.policy))
+        policy = messages.policy_from_message(policy_message(agent.planner.policy))
         assert policy.kind == ("feedback" if planner == "ilqg" else "spline")
         rng = np.random.default_rng(6)
         for state in _states(agent.model, rng, 4, 0.6):
@@ -425,8 +426,7 @@ def test_get_policy_of_an_unknown_agent(served):
 
 def test_get_policy_while_planning_in_the_background(served):
     # Policies fetched while iterations publish: never older than one fetched before, never
-    # ahead of the planner, each stamped when it was published (and fetched promptly: a policy
-    # caught between its publication and its iteration's end is waited for, briefly).
+    # ahead of the planner, each stamped when it was published, and fetched promptly.
     server, _ = served
     with RemoteAgent("cartpole", server_address=f"127.0.0.1:{server.port}", planner="ilqg",
                      settings={"agent_horizon": 0.3}) as agent:
@@ -445,33 +445,27 @@ def test_get_policy_while_planning_in_the_background(served):
     assert iterations == sorted(iterations) and iterations[-1] <= stats.iterations
     published = [p.published for p in fetched if p.iteration]
     assert published == sorted(published) and published[-1] <= time.time()
-    assert slowest < 0.5  # the wait for a policy in its iteration's last microseconds is short
+    assert slowest < 0.5  # GetPolicy waits for nothing
 
 
-def test_the_policy_clock_waits_for_an_iteration_that_is_finishing():
-    # GetPolicy may read a policy between its publication and the end of its iteration, before
-    # the listeners heard of it: the clock waits for that iteration rather than guess.
-    import threading
-    from types import SimpleNamespace
-
-    from recede.server.rpc.service import PolicyClock
-
-    clock = PolicyClock()
-    initial, first = object(), object()
-    planner = SimpleNamespace(policy=initial, previous_policy=initial)
-    agent = SimpleNamespace(planner=planner)
-    assert clock.provenance(planner, initial) == (0, 0.0)
-    clock.on_iteration(agent, SimpleNamespace(iteration=1))  # it published nothing
-    assert clock.provenance(planner, initial) == (0, 0.0)
-    planner.policy = first  # iteration 2 published; its listeners run 50 ms later
-    timer = threading.Timer(0.05, clock.on_iteration, (agent, SimpleNamespace(iteration=2)))
-    t0 = time.perf_counter()
-    timer.start()
-    iteration, published = clock.provenance(planner, first)
-    waited = time.perf_counter() - t0
-    timer.join()
-    assert iteration == 2 and published <= time.time() and 0.04 < waited < 1.0
-    assert clock.provenance(planner, initial) == (0, 0.0)  # now the previous policy
+def test_the_planner_stamps_each_policy_as_it_publishes_it():
+    # One immutable record: a reader gets a policy and its provenance together, with no wait
+    # and no matching of policies to iterations afterwards.
+    with Agent(make_task(point_xml()), nthread=0) as agent:
+        initial = agent.stamped_policy()
+        assert (initial.iteration, initial.published) == (0, 0.0)  # no iteration made it
+        before = time.time()
+        stats = agent.planner_step()
+        stamped = agent.stamped_policy()
+        assert stamped.policy is agent.planner.policy
+        assert stamped.iteration == stats.iteration == 1
+        assert before <= stamped.published <= time.time()
+        assert agent.stamped_policy(previous=True) is initial
+        agent.planner_step()
+        assert agent.stamped_policy(previous=True) is stamped
+        assert agent.stamped_policy().iteration == 2
+        agent.reset()  # the plan starts over: its policy is unpublished again
+        assert (agent.stamped_policy().iteration, agent.stamped_policy().published) == (0, 0.0)
 
 
 def test_recede_watch_summarises_the_policy_stream():
@@ -487,3 +481,18 @@ def test_recede_watch_summarises_the_policy_stream():
         assert 240.0 <= float(text.split()[-3]) < 10_000.0
         unplanned = summary("policy", shared.PublishedPolicy(agent.planner.policy))
         assert unplanned == "iter 0  spline, 2 action(s)"
+
+
+def test_get_policy_sends_the_engine_serialisation_as_it_is(served):
+    # One serialisation from the planner's arrays to the wire: the bytes a client receives are
+    # the adapter's (no parse and re-serialisation by gRPC's generated serializer).
+    from recede.server.rpc import convert
+
+    server, _ = served
+    with RemoteAgent("particle", server_address=f"127.0.0.1:{server.port}") as agent:
+        agent.planner_step(2)
+        raw = agent._channel.unary_unary("/recede.v1.Agent/GetPolicy")(
+            pb.GetPolicyRequest(agent_id=agent.agent_id).SerializeToString(), timeout=30)
+        stamped = server.service.agent(agent.agent_id).stamped_policy()
+        assert raw == convert.policy_response(stamped)
+        assert pb.GetPolicyResponse.FromString(raw).policy.iteration == 2

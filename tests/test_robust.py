@@ -114,7 +114,7 @@ def test_robust_settings_are_listed_for_every_sampling_planner():
         listed = agent.planner_settings()
     assert listed["robust_repetitions"] == (3.0,) and "robust_mass" in listed
     for name, cls in PLANNERS.items():
-        names = {n for n, _, _ in documented_settings(cls)}
+        names = {d.name for d in documented_settings(cls)}
         assert ("robust_mass" in names) == (reads_robust(cls) or name == "robust_sampling"), name
 
 
@@ -162,3 +162,18 @@ def test_robust_plans_handle_a_model_mismatch_better_than_nominal_ones():
               for seed in (0, 1)]
     assert np.mean([m for m, _ in robust]) < np.mean([m for m, _ in nominal]) - 1.0
     assert max(f for _, f in robust) < 1.0 < min(f for _, f in nominal)
+
+
+@pytest.mark.parametrize(("alpha", "tail"), [
+    (0.2, 1),    # 0.2 * 5 = 1 exactly: the single worst return
+    (0.21, 2),   # 1.05: rounded up, the worst two
+    (0.4, 2),    # 2 exactly
+    (0.41, 3),
+    (0.1 * 6, 3),  # 3.0000000000000004 in floating point: rounding adds no copy
+    (0.01, 1),   # never an empty tail
+    (1.0, 5),    # all: the mean
+])
+def test_the_cvar_tail_is_ceil_alpha_k_at_its_boundaries(alpha, tail):
+    returns = np.array([[5.0, 1.0, 4.0, 2.0, 3.0]])  # K = 5
+    expected = np.sort(returns[0])[::-1][:tail].mean()
+    np.testing.assert_allclose(risk_scores(returns, CVAR, alpha), [expected], rtol=0, atol=0)

@@ -15,6 +15,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from test_user_tasks import SLIDER_XML
 
 from recede.protocol.messages import array
+from recede.server.rpc.service import SerializedResponses
 from recede.server.tools.serve import SERVICE_NAME, create_server
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
@@ -877,7 +878,8 @@ def host():
     started = []
 
     def start(service) -> Hosted:
-        srv = grpc.server(futures.ThreadPoolExecutor(max_workers=HOSTED_WORKERS))
+        srv = grpc.server(futures.ThreadPoolExecutor(max_workers=HOSTED_WORKERS),
+                          interceptors=[SerializedResponses()])
         agent_pb2_grpc.add_AgentServicer_to_server(service, srv)
         port = srv.add_insecure_port("127.0.0.1:0")
         srv.start()
@@ -952,13 +954,13 @@ def test_server_info_given_is_what_the_server_answers(host):
 def test_version_is_unknown_when_the_package_is_not_installed(monkeypatch):
     import importlib.metadata
 
-    from recede.server.rpc import service
+    from recede.protocol.version import UNKNOWN, package_version
 
     def not_installed(name):
         raise importlib.metadata.PackageNotFoundError(name)
 
     monkeypatch.setattr(importlib.metadata, "version", not_installed)
-    assert service._version() == "unknown"
+    assert package_version() == UNKNOWN == "unknown"
 
 
 def test_model_xml_errors_are_exact(stub):
@@ -1167,8 +1169,22 @@ def test_catalogue_details(stub):
     for p in planners:
         cls = PLANNERS[p.name]
         assert [(s.name, s.doc) for s in p.settings] == [
-            (n, doc) for n, _, doc in documented_settings(cls)]
+            (d.name, d.doc) for d in documented_settings(cls)]
         assert all(s.doc for s in p.settings), p.name
+    # What a settings panel needs: kind, bounds and choices, as settings.py declares them.
+    trajectories = sampling["sampling_trajectories"]
+    assert (trajectories.kind, trajectories.lower, trajectories.upper) == ("int", 1.0, 4096.0)
+    assert not trajectories.lower_open and trajectories.HasField("lower")
+    representation = sampling["sampling_representation"]
+    assert [(c.value, c.name) for c in representation.choices] == [
+        (0, "zero"), (1, "linear"), (2, "cubic")]
+    exploration = sampling["sampling_exploration"]
+    assert exploration.kind == "floats" and (exploration.min_values, exploration.max_values) == (
+        1, 2)
+    assert exploration.lower == 0.0 and not exploration.HasField("upper")
+    gradient = {s.name: s for s in planners[1].settings}
+    assert gradient["gradient_fd_epsilon"].lower_open  # > 0
+    assert gradient["gradient_fd_centered"].kind == "bool"
 
 
 def test_set_state_time_only_when_given(stub, cartpole):

@@ -315,7 +315,7 @@ def test_dockerignore_keeps_local_state_out_and_the_sources_in():
     copied = [src for line in dockerfile.splitlines() if line.startswith("COPY ")
               and "--from" not in line for src in line.split()[1:-1]]
     assert {"pyproject.toml", "server", "proto", "docker/zenoh"} <= set(copied)
-    for source in copied + ["server/tools/cli.py", "proto/recede/v1/agent.proto",
+    for source in copied + ["server/tools/cli/__init__.py", "proto/recede/v1/agent.proto",
                             "tasks/particle/task.xml"]:
         assert not _ignored(source, patterns), source
 

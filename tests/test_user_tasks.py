@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -227,3 +228,33 @@ def test_guide_example_is_in_the_readme():
         assert f"examples/tasks/reacher/{name}" in readme
     body = (EXAMPLES / "reacher" / "residual.py").read_text()
     assert "class Reacher(Task)" in body
+
+
+def test_a_task_imported_by_two_threads_at_once_is_whole_for_both(tmp_path):
+    # Two agents of a task not yet imported, created at once (the server's threads): the
+    # residual module is in sys.modules while the first thread still executes it, and the
+    # second must wait for it rather than find no Task subclass in the half-made module.
+    folder = tmp_path / "slow_slider"
+    folder.mkdir()
+    (folder / "task.xml").write_text(SLIDER_XML)
+    (folder / "residual.py").write_text(
+        "import time\ntime.sleep(0.3)  # a residual module slow to import\n"
+        + MODULE.replace('"slider"', '"slow_slider"').replace('task_file = "slider.xml"', ""))
+    definition = registry.TaskDefinition("slow_slider", folder / "task.xml",
+                                         "recede_user_tasks.slow_slider_race.residual",
+                                         str(folder), file=folder / "residual.py")
+    results: list[object] = []
+
+    def load() -> None:
+        try:
+            results.append(definition.task_class())
+        except Exception as e:  # the race's symptom, reported by the assert below
+            results.append(e)
+
+    threads = [threading.Thread(target=load) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(TIMEOUT)
+    assert len(results) == 2
+    assert all(isinstance(r, type) and r.name == "slow_slider" for r in results), results

@@ -280,6 +280,16 @@ def test_the_page_connects_and_shows_the_agent(live):
     live.page.get_by_text(live.agent.agent_id).first.wait_for(timeout=DEADLINE * 1e3)
 
 
+@browser_only
+def test_the_control_panel_sits_beside_the_3d_view_not_over_it(live):
+    # A person saw a followed robot half behind a floating panel: the panel is docked, so the
+    # canvas (whose centre the camera follows) ends where the panel begins.
+    canvas = live.page.locator("canvas").first.bounding_box()
+    label = live.page.get_by_text("plan in background", exact=True).first.bounding_box()
+    assert canvas["x"] + canvas["width"] <= label["x"] + 1.0, (canvas, label)
+    assert canvas["width"] > 0.5 * 1280  # the view keeps most of the window
+
+
 def _changed(a: np.ndarray, b: np.ndarray) -> float:
     """Share of pixels that differ visibly between two pictures."""
     return float(np.mean(np.abs(a - b).max(axis=2) > 30))
@@ -335,6 +345,35 @@ def test_the_planner_dropdown_switches_the_planner(live):
     live.page.get_by_role("option", name="ilqg", exact=True).click()
     wait_until(lambda: live.agent.get_planner_settings()["planner"] == "ilqg", DEADLINE,
                "the planner read back over gRPC")
+
+
+@browser_only
+def test_the_settings_panel_sets_a_planner_setting_and_follows_the_planner(live):
+    # The panel is built from ListPlanners' declarations: sampling_representation's choices
+    # make a dropdown; picking one sets it over gRPC (the other settings kept).
+    live.page.get_by_text("Planner settings: sampling", exact=True).click()  # expand it
+    row = _row(live.page, "sampling_representation")
+
+    def pick() -> bool:
+        # The panel redraws as plots update, which can close an open dropdown: open and pick
+        # again until the click lands.
+        row.scroll_into_view_if_needed()  # the panel's last folder, below the plots
+        row.locator("input").first.click()
+        try:
+            live.page.get_by_role("option", name="linear", exact=True).click(timeout=2000)
+        except Exception:  # playwright's TimeoutError: closed before the click
+            live.page.keyboard.press("Escape")
+            return False
+        return True
+
+    wait_until(pick, DEADLINE, "the option picked", interval=0.2)
+    wait_until(lambda: live.agent.get_planner_settings()["settings"][
+        "sampling_representation"] == (1.0,), DEADLINE, "the setting read back over gRPC")
+    assert live.agent.get_planner_settings()["planner"] == "sampling"
+    # Another client switches the planner: the panel follows with the new planner's settings.
+    live.agent.set_planner("gradient")
+    live.page.get_by_text("Planner settings: gradient", exact=True).wait_for(
+        timeout=DEADLINE * 1e3)
 
 
 @browser_only

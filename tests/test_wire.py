@@ -6,12 +6,12 @@ import math
 
 import numpy as np
 import pytest
-from conftest import make_task, point_xml
+from conftest import make_task, point_xml, policy_message
 
 from recede.protocol import messages
 from recede.server.engine.agent import Agent
 from recede.server.engine.errors import InvalidArgumentError
-from recede.server.engine.planners import IterationStats
+from recede.server.engine.planners import IterationStats, StampedPolicy
 from recede.server.engine.state import State
 from recede.server.engine.task import Task
 from recede.server.rpc import convert
@@ -28,6 +28,7 @@ PARAMS = """
 
 # Shapes whose byte lengths need one-, two- and three-byte varints (127 and 16383 are the edges).
 SHAPES = [(0,), (1,), (3,), (2, 3), (16,), (17,), (2048,), (3, 0, 2), (2, 5, 1, 3)]
+
 
 
 @pytest.mark.parametrize("shape", SHAPES)
@@ -261,10 +262,11 @@ def test_policy_payload_and_response_are_exactly_the_message():
     with Agent(make_task(point_xml()), planner="ilqg", nthread=0) as agent:
         agent.planner_step(2)
         policy = agent.planner.policy
-        payload = payloads.policy_payload(policy, 2, 1.5)
-        response = convert.policy_response(policy, 2, 1.5)
+        stamped = StampedPolicy(policy, 2, 1.5)
+        payload = payloads.policy_payload(stamped)
+        response = pb.GetPolicyResponse.FromString(convert.policy_response(stamped))
         assert _canonical(pb.Policy.FromString(payload)) == _canonical(response.policy)
-        assert _canonical(response.policy) == _canonical(messages.policy_message(policy, 2, 1.5))
+        assert _canonical(response.policy) == _canonical(policy_message(policy, 2, 1.5))
         assert response.policy.kind == pb.Policy.FEEDBACK and response.policy.iteration == 2
         decoded = decode("policy", payload)
         assert (decoded.iteration, decoded.published) == (2, 1.5)
@@ -272,4 +274,14 @@ def test_policy_payload_and_response_are_exactly_the_message():
         for t in (state.time - 1.0, state.time, state.time + 0.2, state.time + 9.0):
             np.testing.assert_array_equal(decoded.action(t, state), agent.get_action(time=t))
     with pytest.raises(NotImplementedError, match="has no recede.v1.Policy message"):
-        convert.policy_response(object(), 0, 0.0)
+        convert.policy_response(StampedPolicy(object(), 0, 0.0))
+
+
+def test_a_partial_state_message_sets_only_its_fields():
+    message = messages.state_fields_message(1.5, qpos=[1.0, 2.0], mocap_pos=[[1.0, 2.0, 3.0]],
+                                            qvel=None)
+    fields = messages.state_fields(message)
+    assert sorted(fields) == ["mocap_pos", "qpos", "time"]  # qvel None: left unset
+    assert fields["time"] == 1.5
+    np.testing.assert_array_equal(fields["mocap_pos"], [1.0, 2.0, 3.0])  # flattened
+    assert not messages.state_fields_message().HasField("time")

@@ -29,7 +29,8 @@ from recede.client.channel import open_channel
 from recede.client.stream import Received, Streams, decode
 from recede.client.viewer.page import Page
 from recede.client.viewer.scene import Kinematics, extent, geom_meshes
-from recede.protocol.streams import ROOT
+from recede.protocol.streams import ROOT, agent_of
+from recede.protocol.zenoh_config import reachable_endpoint
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
@@ -44,6 +45,8 @@ _SYNC_PERIOD = 1.0
 # A control a person just moved is not overwritten by the server's older value for this long
 # (s): the streamed weights lag a change by an iteration or two.
 _HOLD = 1.5
+# A bounded integer setting with at most this many steps is a slider (more: a number box).
+_SLIDER_MAX_STEPS = 512
 _NO_AGENT = "(no agent)"
 _BEST_RGB = (255, 96, 0)
 _CANDIDATE_RGB = (150, 175, 215)
@@ -70,7 +73,7 @@ class Counters:
     plots: int = 0
 
 
-def reachable_endpoint(info: pb.GetServerInfoResponse, grpc_address: str) -> str:
+def server_endpoint(info: pb.GetServerInfoResponse, grpc_address: str) -> str:
     """The server's first Zenoh listener, a wildcard host replaced by the gRPC one.
 
     Raises:
@@ -82,11 +85,7 @@ def reachable_endpoint(info: pb.GetServerInfoResponse, grpc_address: str) -> str
     if not info.zenoh_listen:
         raise ViewerError(f"the server at {grpc_address} listens on no Zenoh endpoint; pass "
                           "--connect ENDPOINT (its router) or --zenoh-config FILE")
-    endpoint = info.zenoh_listen[0]
-    host = grpc_address.rsplit(":", 1)[0]
-    for anywhere in ("0.0.0.0", "[::]"):
-        endpoint = endpoint.replace(f"/{anywhere}:", f"/{host}:")
-    return endpoint
+    return reachable_endpoint(info.zenoh_listen[0], grpc_address)
 
 
 class _History:
@@ -359,7 +358,7 @@ class AgentView:
                 "plan in background", False,
                 lambda on: self._changing("planning", client.start_planning if on
                                           else client.stop_planning))
-            planners = self.viewer.planners or [d.planner]
+            planners = list(self.viewer.planner_settings) or [d.planner]
             self._planner_choice = page.dropdown(
                 "planner", planners, d.planner,
                 lambda name: self._changing("planner", lambda: client.set_planner(name)))
@@ -396,6 +395,55 @@ class AgentView:
                 self._action_plot = page.plot("actions", names, PLOT_SECONDS)
             self._rate_plot = page.plot("planner (iterations/s, ms/iteration)",
                                         ["iterations/s", "ms/iteration"], PLOT_SECONDS)
+        self._settings_folder = None
+        self._build_settings(d.planner)
+
+    def _build_settings(self, planner: str) -> None:
+        """The planner's settings panel: one control per setting, as ListPlanners declares it.
+
+        A choice is a dropdown, a switch a checkbox, a bounded integer a slider, anything else
+        a number; a setting of several values shows its first. A change sends every setting of
+        the panel (SetPlanner starts the plan over from the task's settings otherwise).
+        """
+        page = self.viewer.page
+        if self._settings_folder is not None:
+            with contextlib.suppress(Exception):  # already gone with the page
+                self._settings_folder.remove()
+            self._nodes.remove(self._settings_folder)
+        self._settings_planner = planner
+        infos = [s for s in self.viewer.planner_settings.get(planner, ()) if s.min_values == 1]
+        try:
+            current = self.client.get_planner_settings()["settings"]
+        except AgentError:
+            current = {}
+        self._setting_values = {
+            s.name: float((current.get(s.name) or tuple(s.default) or (0.0,))[0]) for s in infos}
+        with page.folder(f"Planner settings: {planner}", expanded=False) as folder:
+            self._settings_folder = folder
+            self._nodes.append(folder)
+            for info in infos:
+                self._setting_control(planner, info, self._setting_values[info.name])
+
+    def _setting_control(self, planner: str, info: pb.SettingInfo, value: float):
+        page = self.viewer.page
+
+        def send(new: float) -> None:
+            self._setting_values[info.name] = new
+            settings = dict(self._setting_values)
+            self._changing(f"setting:{info.name}",
+                           lambda: self.client.set_planner(planner, **settings))
+
+        if info.choices:
+            names = {c.name: c.value for c in info.choices}
+            shown = next((c.name for c in info.choices if c.value == int(value)), None)
+            return page.dropdown(info.name, list(names), shown, lambda n: send(float(names[n])))
+        if info.kind == "bool":
+            return page.checkbox(info.name, bool(value), lambda on: send(1.0 if on else 0.0))
+        if (info.kind == "int" and info.HasField("lower") and info.HasField("upper")
+                and info.upper - info.lower <= _SLIDER_MAX_STEPS):
+            return page.slider(info.name, info.lower, info.upper, value,
+                               lambda v: send(float(round(v))), step=1.0)
+        return page.number(info.name, value, lambda v: send(float(v)))
 
     def _weight_setter(self, name: str) -> Callable[[float], None]:
         def set_weight(value: float) -> None:
@@ -440,6 +488,8 @@ class AgentView:
         if info is not None:
             if fresh("planner"):
                 self._planner_choice.set(info.planner)
+                if info.planner != self._settings_planner:  # switched here or elsewhere
+                    self._build_settings(info.planner)
             if fresh("planning"):
                 self._planning.set(bool(info.planning))
         if mode is not None and fresh("mode"):
@@ -492,8 +542,10 @@ class Viewer:
         self._stub = agent_pb2_grpc.AgentStub(self._channel)
         try:
             info = self._stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=5.0)
-            self.planners = [p.name for p in self._stub.ListPlanners(
-                pb.ListPlannersRequest(), timeout=5.0).planners]
+            listed = self._stub.ListPlanners(pb.ListPlannersRequest(), timeout=5.0).planners
+            #: Each planner (in the server's order) with its settings as the server declares
+            #: them (kind, bounds, choices).
+            self.planner_settings = {p.name: list(p.settings) for p in listed}
         except Exception as e:  # grpc.RpcError: unreachable, refused token, TLS mismatch
             self._channel.close()
             details = e.details() if hasattr(e, "details") else str(e)
@@ -501,7 +553,7 @@ class Viewer:
                 from None
         self.server_id = info.server_id
         if connect is None and zenoh_config is None:
-            connect = reachable_endpoint(info, server_address)
+            connect = server_endpoint(info, server_address)
         self.streams = Streams(connect, config_file=zenoh_config, server=self.server_id,
                                **{k: v for k, v in (zenoh_security or {}).items() if v})
         self.page = Page(host, port, title="recede")
@@ -559,10 +611,10 @@ class Viewer:
     def _on_liveliness(self, sample) -> None:
         import zenoh
 
-        parts = str(sample.key_expr).split("/")
-        if len(parts) != 3:
+        try:
+            agent = agent_of(str(sample.key_expr))[1]
+        except ValueError:  # the server's own token, recede/<server>
             return
-        agent = parts[2]
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._alive.add(agent)

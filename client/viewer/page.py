@@ -181,6 +181,9 @@ class Page:
         # The share link tunnels the page through a public relay: the page's own share button
         # would ask for one, so the button goes and so does the server's way to make one.
         self._server.gui.configure_theme(show_share_button=False)
+        # Docked beside the 3D view rather than floating over it: the camera's centre (where a
+        # followed robot is kept) is then the middle of what a person can see.
+        self._server.gui.main_panel.dock_right()
         self._server.request_share_url = _no_share_link
         self._server.scene.set_up_direction("+z")
         self._view: tuple | None = None

@@ -202,14 +202,6 @@ def geom_meshes(model: mujoco.MjModel) -> list[GeomMesh]:
     return out
 
 
-def mat_to_quat(xmat: np.ndarray) -> np.ndarray:
-    """``(N, 4)`` unit quaternions (w, x, y, z) of ``(N, 9)`` row-major rotation matrices."""
-    out = np.empty((len(xmat), 4))
-    for i, m in enumerate(xmat):
-        mujoco.mju_mat2Quat(out[i], np.ascontiguousarray(m, dtype=float))
-    return out
-
-
 class Kinematics:
     """Body poses of a model for a state: ``qpos`` and mocap poses, through ``mj_kinematics``.
 

@@ -35,6 +35,7 @@ from collections.abc import Mapping, Sequence
 import mujoco
 import numpy as np
 
+from recede.protocol.home import reset_to_home
 from recede.server.engine.background import (
     BACKGROUND_RESERVED_CPUS,
     BackgroundPlanner,
@@ -51,7 +52,13 @@ from recede.server.engine.limits import (
 )
 from recede.server.engine.listeners import AgentListener, Listeners
 from recede.server.engine.parameters import CostConfig
-from recede.server.engine.planners import IterationStats, Planner, Trajectory, settings_numerics
+from recede.server.engine.planners import (
+    IterationStats,
+    Planner,
+    StampedPolicy,
+    Trajectory,
+    settings_numerics,
+)
 from recede.server.engine.planning import build_planning
 from recede.server.engine.registry import load_task
 from recede.server.engine.settings import AgentSettings, to_numerics
@@ -61,7 +68,6 @@ from recede.server.engine.task import Rollout, Task
 
 __all__ = ["Agent", "AgentListener"]
 
-HOME_KEYFRAME = "home"
 # Simulated steps between two checks of an averaged GetAction's cancellation (about 30 ms).
 _CANCEL_CHECK_STEPS = 1000
 
@@ -291,13 +297,8 @@ class Agent:
         Weights, parameters and mode are kept (as MJPC's Reset).
         """
         with self._plan_lock, self._lock:
-            key = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_KEY, HOME_KEYFRAME)
-            if key >= 0:
-                mujoco.mj_resetDataKeyframe(self.model, self._data, key)
-            else:
-                mujoco.mj_resetData(self.model, self._data)
-            mujoco.mj_forward(self.model, self._data)
-            initial = self._data.ctrl.copy() if key >= 0 and self.model.nu else None
+            home = reset_to_home(self.model, self._data)
+            initial = self._data.ctrl.copy() if home and self.model.nu else None
             self.planner.reset(initial)
             self._stats = None
             self._state_changed(State.from_data(self._data))
@@ -460,6 +461,24 @@ class Agent:
     def stats(self) -> IterationStats | None:
         """Statistics of the last planning iteration (None before the first)."""
         return self._stats
+
+    def stamped_policy(self, previous: bool = False) -> StampedPolicy:
+        """The published policy with the iteration and wall time that published it.
+
+        Args:
+            previous: the policy published before it instead (``use_previous_policy``).
+        """
+        planner = self.planner
+        return planner.previous_stamped_policy if previous else planner.stamped_policy
+
+    @property
+    def planner_name(self) -> str:
+        """The active planner's registry name."""
+        return self.planner.name
+
+    def candidate_traces(self) -> np.ndarray:
+        """The last iteration's candidates' trace paths (see ``Planner.candidate_traces``)."""
+        return self.planner.candidate_traces()
 
     def get_action(
         self,

@@ -14,6 +14,7 @@ from collections.abc import Mapping
 import mujoco
 import numpy as np
 
+from recede.protocol.home import reset_to_home
 from recede.server.engine.errors import InvalidArgumentError
 from recede.server.engine.parameters import CostConfig
 from recede.server.engine.task import Rollout, Task, sensor_slices
@@ -34,10 +35,7 @@ def home_rollout(task: Task, shape: tuple[int, int] = BATCH) -> Rollout:
     """
     model = task.model
     data = mujoco.MjData(model)
-    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "home")
-    if key >= 0:
-        mujoco.mj_resetDataKeyframe(model, data, key)
-    mujoco.mj_forward(model, data)
+    reset_to_home(model, data)
 
     def tiled(a: np.ndarray) -> np.ndarray:
         a = np.asarray(a, dtype=float)

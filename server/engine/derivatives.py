@@ -261,3 +261,35 @@ def return_gradient(d: Derivatives) -> tuple[np.ndarray, np.ndarray]:
         lam = cx[t] + d.A[t].T @ lam
     du[-1] += cu[-1]
     return du, lam
+
+
+def return_hessian(d: Derivatives, matrix: np.ndarray) -> np.ndarray:
+    """The Gauss-Newton Hessian of the total return with respect to a spline's nodes.
+
+    Forward sensitivities ``X_{t+1} = A_t X_t + B_t U_t`` (``X_0 = 0``; ``U_t`` the rows of
+    ``matrix``, one per actuator) carry the stage costs' Gauss-Newton Hessians back to the
+    nodes: ``H = sum_t [X_t; U_t]^T [[l_xx, l_xu], [l_ux, l_uu]] [X_t; U_t]``.
+
+    Args:
+        d: derivatives along a trajectory of ``T`` knots (``A (T-1, nx, nx)``, ``B (T-1, nx,
+            nu)`` and the stage costs' ``xx (T, nx, nx)``, ``xu (T, nx, nu)``, ``uu (T, nu,
+            nu)``).
+        matrix: ``(T-1, S)`` the interpolation matrix from nodes to the actions between knots
+            (the terminal knot repeats the last action).
+
+    Returns:
+        ``(S nu, S nu)`` the Hessian, node-major (``theta.reshape(-1)``'s order).
+    """
+    A, B, c = d.A, d.B, d.cost
+    T1, S = matrix.shape
+    nx, nu = B.shape[1], B.shape[2]
+    # U[t]: (nu, S nu), the action at knot t as a function of the nodes.
+    U = np.einsum("ts,jk->tjsk", matrix, np.eye(nu)).reshape(T1, nu, S * nu)
+    U = np.concatenate([U, U[-1:]])  # (T, nu, P): the terminal knot repeats the last action
+    X = np.zeros((T1 + 1, nx, S * nu))
+    for t in range(T1):  # forward sensitivities, a recurrence as the adjoint pass
+        X[t + 1] = A[t] @ X[t] + B[t] @ U[t]
+    Xt, Ut = X.transpose(0, 2, 1), U.transpose(0, 2, 1)
+    cross = (Xt @ c.xu @ U).sum(axis=0)
+    H = (Xt @ c.xx @ X).sum(axis=0) + (Ut @ c.uu @ U).sum(axis=0) + cross + cross.T
+    return 0.5 * (H + H.T)

@@ -41,6 +41,8 @@ log = logging.getLogger("recede.server")
 TASK_FILE = "task.xml"
 RESIDUAL_MODULE = "residual"
 ENTRY_POINT_GROUP = "recede.tasks"
+# Held while a task's residual module is imported (see TaskDefinition._module).
+_IMPORT_LOCK = threading.RLock()
 _MODULE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
 
 
@@ -91,11 +93,15 @@ class TaskDefinition:
     class_name: str | None = None
 
     def _module(self) -> ModuleType:
-        if self.module in sys.modules:
-            return sys.modules[self.module]
-        if self.file is not None:
-            return _import_file(self.file, self.module)
-        return importlib.import_module(self.module)
+        # Under the lock: a module another thread is still executing is already in sys.modules,
+        # and read from there half-made it has no Task subclass yet (two agents of a task created
+        # at once, on the server's threads).
+        with _IMPORT_LOCK:
+            if self.module in sys.modules:
+                return sys.modules[self.module]
+            if self.file is not None:
+                return _import_file(self.file, self.module)
+            return importlib.import_module(self.module)
 
     def task_class(self) -> type[Task]:
         """Imports the residual module and returns the task's ``Task`` subclass."""

@@ -128,11 +128,51 @@ def to_numerics(obj: Any, prefix: str) -> dict[str, tuple[float, ...]]:
     return out
 
 
-def documented(cls: type, prefix: str) -> list[tuple[str, tuple[float, ...], str]]:
-    """``(full name, default values, doc)`` of every setting of a settings class."""
+@dataclasses.dataclass(frozen=True)
+class SettingDoc:
+    """One setting as a client sees it: enough to draw a control for it and check a value.
+
+    Attributes:
+        name: the full numeric name (``sampling_trajectories``).
+        default: the default values.
+        doc: one line, with units.
+        kind: ``"int"``, ``"float"``, ``"bool"`` or ``"floats"`` (several values).
+        lower: the smallest allowed value (None: no bound); excluded if ``lower_open``.
+        upper: the largest allowed value, inclusive (None: no bound).
+        lower_open: whether ``lower`` itself is excluded.
+        choices: an enumeration's values and their names (empty: not an enumeration).
+        count: how many values it takes, ``(min, max)``.
+    """
+
+    name: str
+    default: tuple[float, ...]
+    doc: str
+    kind: str
+    lower: float | None
+    upper: float | None
+    lower_open: bool
+    choices: tuple[tuple[int, str], ...]
+    count: tuple[int, int]
+
+
+_KIND_NAMES = {int: "int", float: "float", bool: "bool", tuple: "floats"}
+
+
+def documented(cls: type, prefix: str) -> list[SettingDoc]:
+    """Every setting of a settings class, as :class:`SettingDoc`."""
     defaults = to_numerics(cls(), prefix)
-    return [(f"{prefix}_{f.name}", defaults[f"{prefix}_{f.name}"], f.metadata["doc"])
-            for f in dataclasses.fields(cls)]
+    out = []
+    for f in dataclasses.fields(cls):
+        meta, name = f.metadata, f"{prefix}_{f.name}"
+        lower, upper = meta["lower"], meta["upper"]
+        if meta["kind"] is bool:
+            lower, upper = 0.0, 1.0
+        out.append(SettingDoc(
+            name, defaults[name], meta["doc"], _KIND_NAMES[meta["kind"]],
+            None if lower is None else float(lower), None if upper is None else float(upper),
+            bool(meta["lower_open"]), tuple(sorted((meta["choices"] or {}).items())),
+            tuple(meta["count"])))
+    return out
 
 
 INTEGRATORS = {0: "Euler", 1: "RK4", 2: "implicit", 3: "implicitfast"}

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from recede.protocol.messages import policy_bytes, tensor
+from recede.protocol.messages import field_bytes, policy_bytes, tensor
 from recede.server.engine.errors import InvalidArgumentError
 from recede.server.engine.planners import Trajectory
 from recede.server.engine.spec import SelectionParameter
@@ -45,14 +45,29 @@ def trajectory_message(traj: Trajectory | None) -> pb.GetBestTrajectoryResponse:
     )
 
 
-def policy_response(policy, iteration: int, published: float) -> pb.GetPolicyResponse:
-    """A GetPolicyResponse of an engine policy (arrays serialised as packed bytes, then parsed).
+def policy_response(stamped) -> bytes:
+    """The GetPolicyResponse of a stamped policy, serialised once (arrays as packed bytes).
+
+    The server sends it as it is (:class:`~recede.server.rpc.service.SerializedResponses`).
 
     Raises:
         NotImplementedError: the policy has no message (UNIMPLEMENTED).
     """
-    return pb.GetPolicyResponse(policy=pb.Policy.FromString(
-        policy_bytes(policy, iteration, published)))
+    body = policy_bytes(stamped.policy, stamped.iteration, stamped.published)
+    return field_bytes(pb.GetPolicyResponse, "policy", body)
+
+
+def setting_info(d) -> pb.SettingInfo:
+    """The SettingInfo of a setting's :class:`~recede.server.engine.settings.SettingDoc`."""
+    info = pb.SettingInfo(
+        name=d.name, default=list(d.default), doc=d.doc, kind=d.kind, lower_open=d.lower_open,
+        choices=[pb.SettingChoice(value=v, name=n) for v, n in d.choices],
+        min_values=d.count[0], max_values=d.count[1])
+    if d.lower is not None:
+        info.lower = d.lower
+    if d.upper is not None:
+        info.upper = d.upper
+    return info
 
 
 def model_bytes(model) -> bytes:
@@ -84,7 +99,7 @@ def describe_agent(agent_id: str, agent, stream_key: str = "") -> pb.CreateAgent
     return pb.CreateAgentResponse(
         agent_id=agent_id,
         task_id=agent.task.name,
-        planner=agent.planner.name,
+        planner=agent.planner_name,
         model=pb.ModelInfo(
             nq=m.nq, nv=m.nv, na=m.na, nu=m.nu, nmocap=m.nmocap, nuserdata=m.nuserdata,
             nsensordata=m.nsensordata, timestep=m.opt.timestep,

@@ -20,6 +20,7 @@ import grpc
 import numpy as np
 
 from recede.protocol import messages
+from recede.protocol.version import package_version
 from recede.server.engine.agent import Agent
 from recede.server.engine.background import BACKGROUND_RESERVED_CPUS
 from recede.server.engine.checks import check_residual
@@ -41,74 +42,18 @@ from recede.v1 import agent_pb2_grpc
 
 log = logging.getLogger("recede.server")
 
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("recede")
-    except PackageNotFoundError:  # running from a source tree that was never installed
-        return "unknown"
-
-
 class ResourceExhaustedError(Exception):
     """The server holds as many agents as it may."""
-
-
-class PolicyClock:
-    """Which iteration published each of an agent's recent policies, and when (for GetPolicy).
-
-    An :class:`~recede.server.engine.agent.AgentListener`: after every planner iteration it notes
-    the planner's policy, if new, with the iteration and the wall-clock time. A policy that no
-    iteration published (the initial one after a reset or a planner change) is iteration 0,
-    published at 0.
-    """
-
-    _KEEP = 8  # policies remembered: the current and previous ones, with room for slow readers
-
-    def __init__(self) -> None:
-        self._recent: tuple = ()  # (policy, iteration, published), newest first
-        self._noted = threading.Condition()
-
-    def on_state(self, agent: Agent, state, sequence: int) -> None:
-        """Nothing: a state change publishes no policy."""
-
-    def on_iteration(self, agent: Agent, stats) -> None:
-        """Notes the policy the iteration left published, if it is new."""
-        planner = agent.planner
-        policy = planner.policy
-        if policy is planner.previous_policy:  # nothing published since the planner restarted
-            return
-        with self._noted:
-            if not self._recent or self._recent[0][0] is not policy:
-                self._recent = ((policy, stats.iteration, time.time()),) + self._recent[
-                    :self._KEEP - 1]
-            self._noted.notify_all()
-
-    def _find(self, policy) -> tuple[int, float] | None:
-        for noted, iteration, published in self._recent:
-            if noted is policy:
-                return iteration, published
-        return None
-
-    def provenance(self, planner, policy, timeout: float = 1.0) -> tuple[int, float]:
-        """``(iteration, published)`` of ``policy``, read from ``planner`` just before.
-
-        A policy published by an iteration whose listeners have not run yet (the microseconds
-        between the two) is waited for, up to ``timeout`` s.
-        """
-        found = self._find(policy)
-        if found is None and policy is planner.previous_policy:
-            found = self._find(policy) or (0, 0.0)  # never published (or noted since)
-        if found is None:
-            with self._noted:
-                self._noted.wait_for(lambda: self._find(policy) is not None, timeout)
-            found = self._find(policy)
-        return found if found is not None else (0, 0.0)
 
 
 # Longest status message the server sends: gRPC carries it in metadata (8 KiB by default), and
 # a longer one would reach the client as RESOURCE_EXHAUSTED instead of the real status.
 _MAX_DETAILS = 4000
+# A created agent is only handed out with this much of its call's deadline left (s): with less,
+# the reply would likely reach a client that has already given up (its DEADLINE_EXCEEDED), and
+# the agent would be held by nobody. is_active() alone misses a deadline that passed while the
+# agent was built but whose cancellation the server's completion queue has not processed yet.
+_REPLY_MARGIN_S = 0.005
 
 
 def _details(error: BaseException | str) -> str:
@@ -175,12 +120,37 @@ def _rpc(method: Callable) -> Callable:
     return wrapper
 
 
-# Client models (files, sizes, compiled-model sanity) are checked in their own module.
-check_model_xml = client_models.check_model_xml
+class SerializedResponses(grpc.ServerInterceptor):
+    """Sends a handler's response as it is when the handler returns it serialised (bytes).
+
+    GetPolicy returns its response serialised once, from the policy's arrays; gRPC's generated
+    serializer would need a message (a parse and a second serialisation). A server that hosts
+    :class:`~recede.server.rpc.service.AgentService` installs this interceptor.
+    """
+
+    #: The methods whose handlers return serialised responses.
+    METHODS = frozenset({"/recede.v1.Agent/GetPolicy"})
+
+    def intercept_service(self, continuation, handler_call_details):
+        """The method's handler, its response serializer passing bytes through."""
+        handler = continuation(handler_call_details)
+        if (handler is None or handler.unary_unary is None
+                or handler_call_details.method not in self.METHODS):
+            return handler
+        serializer = handler.response_serializer
+
+        def serialize(response):
+            return response if isinstance(response, bytes) else serializer(response)
+
+        return grpc.unary_unary_rpc_method_handler(
+            handler.unary_unary, request_deserializer=handler.request_deserializer,
+            response_serializer=serialize)
 
 
 class AgentService(agent_pb2_grpc.AgentServicer):
     """Hosts many agents, each with its own task, planner and state.
+
+    A gRPC server hosting it installs :class:`SerializedResponses` (``create_server`` does).
 
     Args:
         max_agents: agents the server may hold at once (RESOURCE_EXHAUSTED beyond).
@@ -205,11 +175,10 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         self._reserve_cpus = reserve_cpus
         self._agents: dict[str, Agent] = {}
         self._stream_keys: dict[str, str] = {}
-        self._clocks: dict[str, PolicyClock] = {}
         self._lock = threading.Lock()
         self._creating = 0  # creations past the max-agents check, not yet inserted
         self._on_change = on_change or (lambda agent_id, agent: "")
-        self._server_info = server_info or pb.GetServerInfoResponse(version=_version())
+        self._server_info = server_info or pb.GetServerInfoResponse(version=package_version())
 
     def agent(self, agent_id: str) -> Agent:
         """An agent by id.
@@ -227,7 +196,6 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         """Closes every agent."""
         with self._lock:
             agents, self._agents = list(self._agents.items()), {}
-            self._clocks = {}
         for agent_id, agent in agents:
             self._on_change(agent_id, None)
             agent.close()
@@ -264,19 +232,15 @@ class AgentService(agent_pb2_grpc.AgentServicer):
             with self._lock:
                 self._creating -= 1
             raise
-        clock = PolicyClock()
-        agent.add_listener(clock)  # before the streams': it notes a policy before they see it
         with self._lock:
             self._creating -= 1
             agent_id = self._new_id(task.name)
             self._agents[agent_id] = agent
-            self._clocks[agent_id] = clock
         try:
             key = self._on_change(agent_id, agent)
         except Exception:
             with self._lock:
                 self._agents.pop(agent_id, None)
-                self._clocks.pop(agent_id, None)
             agent.close()
             raise
         with self._lock:
@@ -289,10 +253,14 @@ class AgentService(agent_pb2_grpc.AgentServicer):
             self._on_change(agent_id, None)
             raise FailedPreconditionError(
                 f"agent '{agent_id}' was closed while it was being created")
-        if not context.is_active():
-            # Its client is gone (deadline or cancel): nobody would ever hold this agent.
+        gone = ("cancelled" if not context.is_active()
+                else "deadline" if context.time_remaining() < _REPLY_MARGIN_S else None)
+        if gone is not None:
+            # Its client is gone (or will be before the reply): nobody would hold this agent.
             self._close(agent_id)
-            raise CancelledError("cancelled", "the client went away while its agent was created")
+            raise CancelledError(gone, "the client went away while its agent was created"
+                                 if gone == "cancelled" else
+                                 "the deadline passed while the agent was created")
         return convert.describe_agent(agent_id, agent, key)
 
     def _new_id(self, task_name: str) -> str:
@@ -309,7 +277,6 @@ class AgentService(agent_pb2_grpc.AgentServicer):
             if agent is None:
                 raise NotFoundError("agent", agent_id, self._agents)
             self._stream_keys.pop(agent_id, None)
-            self._clocks.pop(agent_id, None)
         self._on_change(agent_id, None)
         agent.close()
 
@@ -353,8 +320,7 @@ class AgentService(agent_pb2_grpc.AgentServicer):
     def ListPlanners(self, request, context):
         return pb.ListPlannersResponse(planners=[
             pb.PlannerInfo(name=cls.name, index=cls.index, settings=[
-                pb.SettingInfo(name=n, default=list(v), doc=doc)
-                for n, v, doc in documented_settings(cls)])
+                convert.setting_info(d) for d in documented_settings(cls)])
             for cls in PLANNERS.values()])
 
     # -- state, actions, planning ---------------------------------------------------------------
@@ -371,7 +337,8 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         if request.return_action:
             # GetAction's answer (no options) at this very state, even if another request sets
             # a state in between: the policy at the state's time, with its feedback.
-            response.action.extend(agent.planner.policy.action(state.time, state).tolist())
+            policy = agent.stamped_policy().policy
+            response.action.extend(policy.action(state.time, state).tolist())
         return response
 
     @_rpc
@@ -388,13 +355,9 @@ class AgentService(agent_pb2_grpc.AgentServicer):
 
     @_rpc
     def GetPolicy(self, request, context):
-        agent = self.agent(request.agent_id)
-        with self._lock:
-            clock = self._clocks.get(request.agent_id) or PolicyClock()
-        planner = agent.planner
-        policy = planner.previous_policy if request.use_previous_policy else planner.policy
-        iteration, published = clock.provenance(planner, policy)
-        return convert.policy_response(policy, iteration, published)
+        # Serialised once, from the arrays; sent as it is (SerializedResponses).
+        stamped = self.agent(request.agent_id).stamped_policy(request.use_previous_policy)
+        return convert.policy_response(stamped)
 
     @_rpc
     def PlannerStep(self, request, context):
@@ -515,7 +478,7 @@ class AgentService(agent_pb2_grpc.AgentServicer):
     def GetPlannerSettings(self, request, context):
         agent = self.agent(request.agent_id)
         return pb.GetPlannerSettingsResponse(
-            planner=agent.planner.name,
+            planner=agent.planner_name,
             settings=messages.settings_message(agent.planner_settings()),
             horizon_steps=agent.settings.horizon_steps)
 

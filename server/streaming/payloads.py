@@ -15,13 +15,13 @@ def action_payload(time: float, action: np.ndarray, sequence: int, iteration: in
                             iteration=iteration).SerializeToString()
 
 
-def policy_payload(policy, iteration: int, published: float) -> bytes:
-    """A serialised Policy: everything GetAction evaluates, with its provenance.
+def policy_payload(stamped) -> bytes:
+    """A serialised Policy of a stamped policy: what GetAction evaluates, and its provenance.
 
     Raises:
         NotImplementedError: a kind of policy that has no message.
     """
-    return policy_bytes(policy, iteration, published)
+    return policy_bytes(stamped.policy, stamped.iteration, stamped.published)
 
 
 def plan_payload(traj: Trajectory, iteration: int) -> bytes:

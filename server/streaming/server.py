@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 
 from recede.protocol import messages
@@ -59,7 +58,7 @@ class _Snapshot:
     candidates: object  # (K, T, ntrace, 3) copy, or None when traces are unwatched
     weights: object
     rate: float
-    policy: tuple | None = None  # (policy, iteration, published) when the policy is watched
+    policy: object = None  # the StampedPolicy when the policy stream is watched
 
 
 class AgentStreams:
@@ -90,8 +89,6 @@ class AgentStreams:
                 express=fast,
             )
         self._closed = False
-        # The published policy, the iteration that published it and when (wall clock).
-        self._policy: tuple = (None, 0, 0.0)
         self._unsendable = False  # a policy without a message was reported
         self._pending: _Snapshot | None = None
         self._wake = threading.Condition()
@@ -125,18 +122,13 @@ class AgentStreams:
         # On the planning thread: only take a snapshot (the candidates' buffers are reused by
         # the next iteration) and hand it to the publishing thread, which serialises and puts
         # while the next iteration's rollouts run (they release the GIL).
-        planner = agent.planner
-        policy = planner.policy
-        if policy is not self._policy[0]:  # a new policy (noted even while unwatched)
-            self._policy = ((policy, 0, 0.0) if policy is planner.previous_policy  # unplanned
-                            else (policy, stats.iteration, time.time()))
         watched = {name for name in _ITERATION_STREAMS if self._watched(name)}
         if not watched:
             return
-        candidates = agent.planner.candidate_traces() if "traces" in watched else None
+        candidates = agent.candidate_traces() if "traces" in watched else None
         snapshot = _Snapshot(watched, stats, agent.best_trajectory(), candidates,
                              agent.config.weights, agent.iterations_per_second,
-                             self._policy if "policy" in watched else None)
+                             agent.stamped_policy() if "policy" in watched else None)
         with self._wake:
             self._pending = snapshot  # latest value: a slower publisher skips iterations
             self._wake.notify()
@@ -158,7 +150,7 @@ class AgentStreams:
         traj, iteration, pub = snap.trajectory, snap.stats.iteration, self._pub
         if snap.policy is not None:
             try:
-                pub["policy"].put(payloads.policy_payload(*snap.policy))
+                pub["policy"].put(payloads.policy_payload(snap.policy))
             except NotImplementedError as e:  # a plugin planner's own kind of policy
                 if not self._unsendable:
                     self._unsendable = True

@@ -16,10 +16,8 @@ ran on; the new rows are marked ``(new)``. Only the new rows go to stdout.
 
 from __future__ import annotations
 
-import json
 import os
 import platform
-import re
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -32,6 +30,7 @@ from recede.server.engine.agent import Agent
 from recede.server.engine.registry import task_definitions
 from recede.server.engine.rollout import available_cpus
 from recede.server.tools.demo import START_QVEL_STD, ProgressBar, run_closed_loop, seeded_start
+from recede.server.tools.report import Report, kept_note, publish
 
 BEGIN = "<!-- recede bench tasks: begin -->"
 END = "<!-- recede bench tasks: end -->"
@@ -202,7 +201,6 @@ def bench_tasks(names: Sequence[str] | None = None, duration: float | None = Non
 
 COLUMNS = ("task", "planner", "control step (s)", "sim (s)", "wall (s)", "real-time factor",
            "mean cost", "final cost", "final cost range", "successes", "date")
-NEW = " (new)"
 
 
 def _cells(r: dict) -> list[str]:
@@ -212,52 +210,7 @@ def _cells(r: dict) -> list[str]:
             f"{r['final_cost']:.4g}", cost_range_cell(r), successes_cell(r)]
 
 
-def section_table(path: Path, begin: str, end: str) -> tuple[list[dict[str, str]], str]:
-    """The table of a marked markdown section as written, and the section's text.
-
-    Returns:
-        One dict per table row (header cell -> cell; a short row lacks the missing columns), and
-        the text between the markers ("" when the file or the section is missing).
-    """
-    text = path.read_text() if path.exists() else ""
-    if begin not in text or end not in text:
-        return [], ""
-    body = text.split(begin, 1)[1].split(end, 1)[0]
-    header, rows = None, []
-    for line in body.splitlines():
-        if not line.startswith("|") or set(line) <= set("|-: "):
-            continue
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if header is None:
-            header = cells
-        else:
-            rows.append(dict(zip(header, cells, strict=False)))
-    return rows, body
-
-
-def section_rows(path: Path, begin: str = BEGIN, end: str = END) -> dict[str, dict]:
-    """The rows of the task section of a markdown file as it is: task -> row.
-
-    Each row is ``{"task", "cells", "date", "reason"}``: its cells in :data:`COLUMNS` order (the
-    date apart; a column the file lacks reads "-"), the date it ran on (its own column, else the
-    section's "run on" date) and its line under "Success criteria as judged" (or None).
-    """
-    table, body = section_table(path, begin, end)
-    run_on = re.search(r"run on (\d{4}-\d{2}-\d{2})", body)
-    rows = {}
-    for row in table:
-        if "task" not in row:
-            continue
-        row_date = row.get("date", run_on.group(1) if run_on else "-").removesuffix(NEW)
-        if "successes" not in row and "success" in row:
-            row["successes"] = row["success"]  # a row of one seed, written before --seeds
-        rows[row["task"]] = {"task": row["task"], "cells": [row.get(c, "-") for c in COLUMNS[:-1]],
-                             "date": row_date, "reason": None}
-    for line in body.splitlines():
-        task, sep, reason = line.removeprefix("- ").partition(": ")
-        if line.startswith("- ") and sep and task in rows:
-            rows[task]["reason"] = reason
-    return rows
+REPORT = Report(BEGIN, END, COLUMNS, ("task",), "tasks", _cells)
 
 
 def task_names(items: Sequence[str], command: str) -> tuple[list[str], list[str]] | None:
@@ -284,32 +237,6 @@ def task_names(items: Sequence[str], command: str) -> tuple[list[str], list[str]
     return [known[n.lower()] for n in names], paths
 
 
-def publish(section: Sequence[str], kept: int, output: str, json_path: str, payload: dict,
-            begin: str = BEGIN, end: str = END) -> None:
-    """Prints a bench's new rows, then writes its section and its JSON file (where given).
-
-    Args:
-        section: the markdown section (:func:`markdown`'s lines).
-        kept: how many rows of earlier runs are in it (then only the new rows are printed).
-        output: the markdown file ("" to skip).
-        json_path: the JSON file ("" to skip).
-        payload: what the JSON file holds.
-        begin: the marker line that opens the section.
-        end: the marker line that closes it.
-    """
-    table = [line for line in section if line.startswith("|")]
-    print("\n".join(table[:2] + [line for line in table[2:] if NEW in line or not kept]))
-    if kept:
-        print(f"(kept {kept} row(s) of earlier runs)")
-    if output:
-        write_section(Path(output), section, begin, end)
-    if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(payload, indent=2) + "\n")
-    if output or json_path:
-        print(f"wrote {' and '.join(x for x in (output, json_path) if x)}", file=sys.stderr)
-
-
 def markdown(rows: Sequence[dict], host: dict, date: str,
              kept: Sequence[dict] = ()) -> list[str]:
     """The BENCHMARKS.md section of a run.
@@ -318,15 +245,9 @@ def markdown(rows: Sequence[dict], host: dict, date: str,
         rows: this run's results (:func:`bench_tasks`).
         host: the machine (:func:`machine`).
         date: this run's date.
-        kept: rows of earlier runs to keep (as :func:`section_rows` gives them, or results with
-            their ``date``); with any, this run's rows are marked ``(new)``.
+        kept: rows of earlier runs to keep (as :meth:`Report.kept` gives them: results with
+            their ``date``, or rows as written); with any, this run's rows are marked ``(new)``.
     """
-    mark = NEW if kept else ""
-    table = [(_cells(r), date + mark, r["reason"]) for r in rows]
-    for r in kept:
-        cells = r["cells"] if "cells" in r else _cells(r)
-        table.append((cells, r.get("date") or "-", r.get("reason")))
-    table.sort(key=lambda t: t[0][0])
     lines = [
         BEGIN,
         "## Tasks in closed loop (`recede bench tasks`)",
@@ -337,36 +258,13 @@ def markdown(rows: Sequence[dict], host: dict, date: str,
         f"planner iteration(s) per control step, once per seed ({seeds_text(rows)}). "
         + SEEDS_NOTE + " Targets: every task meets its success criterion on every seed; "
         f"{', '.join(SMALL_TASKS[:-1])} and {SMALL_TASKS[-1]} run faster than real time."
-        + (f" Rows marked `{NEW.strip()}` ran on this date and machine; the others are kept "
-           "from earlier runs, on the dates shown." if kept else ""),
+        + kept_note(kept),
         "",
-        "| " + " | ".join(COLUMNS) + " |",
-        "|" + "---|" * len(COLUMNS),
+        *REPORT.table(rows, date, kept),
+        "",
+        END,
     ]
-    lines += ["| " + " | ".join([*cells, when]) + " |" for cells, when, _ in table]
-    lines += ["", "Success criteria as judged:", ""]
-    lines += [f"- {cells[0]}: {reason}" for cells, _, reason in table if reason]
-    lines += ["", END]
     return lines
-
-
-def write_section(path: Path, lines: Sequence[str], begin: str = BEGIN, end: str = END) -> None:
-    """Replaces (or appends) a marked section of a markdown file (default: the task bench's).
-
-    Args:
-        path: the markdown file (created if missing).
-        lines: the section, its ``begin`` and ``end`` marker lines included.
-        begin: the marker line that opens the section in the file.
-        end: the marker line that closes it.
-    """
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    section = "\n".join(lines)
-    if begin in text and end in text:
-        head, rest = text.split(begin, 1)
-        text = head + section + rest.split(end, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    path.write_text(text)
 
 
 def main(args) -> int:
@@ -380,19 +278,11 @@ def main(args) -> int:
     host, date = machine(), time.strftime("%Y-%m-%d")
     for r in rows:
         r["date"] = date
-    fresh = {r["task"] for r in rows}
-    earlier = []  # a partial run keeps the other tasks' results, each with its own date
-    if names and args.json and Path(args.json).is_file():
-        last = json.loads(Path(args.json).read_text())
-        earlier = [{**r, "date": r.get("date", last.get("date", "-"))}
-                   for r in last.get("tasks", []) if r["task"] not in fresh]
-    kept = {}
-    if names and args.output:
-        kept = {t: r for t, r in section_rows(Path(args.output)).items() if t not in fresh}
-    kept.update({r["task"]: r for r in earlier if r["task"] not in kept})
-    section = markdown(rows, host, date, kept=list(kept.values()))
+    # A run of some tasks keeps the other tasks' results, each with its own date.
+    earlier, kept = REPORT.kept(rows, args.output, args.json, partial=bool(names))
+    section = markdown(rows, host, date, kept=kept)
     merged = sorted(earlier + rows, key=lambda r: r["task"])
     publish(section, len(kept), args.output, args.json,
-            {"machine": host, "date": date, "tasks": merged})
+            {"machine": host, "date": date, "tasks": merged}, BEGIN, END)
     failed = [r["task"] for r in rows if r["success"] is False]
     return 1 if failed else 0

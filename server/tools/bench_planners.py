@@ -8,9 +8,11 @@ reports how many seeds met the task's success criterion, whether the README says
 suits the task (:data:`SUITS`: those pairs must succeed on :data:`MIN_SUCCESS_RATE` of the
 seeds, else the bench exits 1), planner iterations per second of wall time, the real-time
 factor and the median mean and final cost with the final cost's range.
-Results go to a marked section of ``BENCHMARKS.md`` and to a JSON file, with the machine. A
-task's settings tuned for its default planner (``sampling_*`` numerics, say) reach only that
-planner: the table shows what each planner does out of the box.
+Results go to a marked section of ``BENCHMARKS.md`` and to a JSON file, with the machine; a
+run of some tasks or planners keeps the other pairs' rows
+(:class:`recede.server.tools.report.Report`). A task's settings tuned for its default planner
+(``sampling_*`` numerics, say) reach only that planner: the table shows what each planner does
+out of the box.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ from recede.server.tools.bench import (
     SEEDS_NOTE,
     cost_range_cell,
     machine,
-    publish,
     run_seeds,
     seed_list,
     seeds_text,
@@ -33,6 +34,7 @@ from recede.server.tools.bench import (
     summarise,
     task_names,
 )
+from recede.server.tools.report import Report, kept_note, publish
 
 BEGIN = "<!-- recede bench planners: begin -->"
 END = "<!-- recede bench planners: end -->"
@@ -40,21 +42,21 @@ END = "<!-- recede bench planners: end -->"
 # planner on 2 cores and are left to `recede bench tasks` with their default planners.
 DEFAULT_TASKS = ("particle", "cartpole", "acrobot", "swimmer", "quadrotor")
 COLUMNS = ("task", "planner", "suits", "successes", "iterations/s", "real-time factor",
-           "mean cost", "final cost", "final cost range", "wall (s)")
+           "mean cost", "final cost", "final cost range", "wall (s)", "date")
 
 
 # The tasks each planner is meant for (of DEFAULT_TASKS), as the README's "Which planner for
 # which task" says (tests/test_bench_planners.py keeps the two the same). The bench holds each
 # pair to MIN_SUCCESS_RATE of its seeds; the other pairs it runs and shows, unheld.
 SUITS = {
-    "sampling": ("particle", "cartpole", "acrobot", "quadrotor"),
-    "gradient": ("particle", "quadrotor"),
+    "sampling": ("particle", "cartpole", "acrobot", "swimmer", "quadrotor"),
+    "gradient": ("particle", "cartpole", "swimmer", "quadrotor"),
     "ilqg": ("particle", "swimmer", "quadrotor"),
     "ilqs": ("particle", "cartpole", "swimmer", "quadrotor"),
-    "robust_sampling": ("particle", "cartpole", "acrobot"),
-    "cross_entropy": ("particle", "cartpole"),
+    "robust_sampling": ("particle", "cartpole", "acrobot", "swimmer"),
+    "cross_entropy": ("particle", "cartpole", "acrobot", "swimmer"),
     "sample_gradient": ("particle", "cartpole"),
-    "mppi": ("particle", "cartpole", "acrobot"),
+    "mppi": ("particle", "cartpole", "acrobot", "swimmer"),
 }
 MIN_SUCCESS_RATE = 0.9
 
@@ -88,17 +90,26 @@ def bench_planners(tasks: Sequence[str] = DEFAULT_TASKS, planners: Sequence[str]
             runs = run_seeds(lambda seed, t=task, p=planner: Agent(t, planner=p, seed=seed),
                              seeds, duration, iterations, label=f"{task:<12} {planner:<16}",
                              progress=progress)
-            row = summarise(runs, iterations)
-            row["suits"] = suits(row["planner"], row["task"])
-            row["held"] = None
-            if row["suits"] and row["successes"] is not None:
-                row["held"] = row["successes"] >= MIN_SUCCESS_RATE * len(runs)
+            row = judged(summarise(runs, iterations))
             rows.append(row)
             if progress:
                 print(f"  {task} {planner}: success {successes_cell(row)}, "
                       f"{row['iterations_per_second']:.0f} it/s, {row['realtime_factor']:.2f}x "
                       f"real time, mean cost {row['mean_cost']:.4g}", file=sys.stderr)
     return rows
+
+
+def judged(row: dict) -> dict:
+    """``row`` with ``suits`` (:func:`suits`) and ``held``.
+
+    ``held``: for a pair it suits, whether at least :data:`MIN_SUCCESS_RATE` of the seeds
+    succeeded (None for the others).
+    """
+    row["suits"] = suits(row["planner"], row["task"])
+    row["held"] = None
+    if row["suits"] and row.get("successes") is not None:
+        row["held"] = row["successes"] >= MIN_SUCCESS_RATE * len(row.get("seeds", [0]))
+    return row
 
 
 def _cells(r: dict) -> list[str]:
@@ -111,10 +122,23 @@ def _cells(r: dict) -> list[str]:
             f"{r['wall_time']:.1f}"]
 
 
-def markdown(rows: Sequence[dict], host: dict, date: str) -> list[str]:
-    """The BENCHMARKS.md section of a run."""
+def _order(key: tuple[str, ...]) -> tuple:
+    """Rows in :data:`DEFAULT_TASKS`' order (other tasks after, by name), then by planner."""
+    task, planner = key
+    return (DEFAULT_TASKS.index(task) if task in DEFAULT_TASKS else len(DEFAULT_TASKS), task,
+            planner)
+
+
+REPORT = Report(BEGIN, END, COLUMNS, ("task", "planner"), "runs", _cells, _order)
+
+
+def markdown(rows: Sequence[dict], host: dict, date: str,
+             kept: Sequence[dict] = ()) -> list[str]:
+    """The BENCHMARKS.md section of a run, with ``kept`` rows of earlier runs beside it."""
     budget = rows[0]["iterations_per_step"] if rows else 1
-    claimed = [r for r in rows if r["suits"]]
+    # Kept result rows (from the JSON file) are judged by today's claims too.
+    judged_rows = [*rows, *(r for r in kept if "suits" in r)]
+    claimed = [r for r in judged_rows if r["suits"]]
     held = sum(bool(r["held"]) for r in claimed)
     lines = [
         BEGIN,
@@ -128,16 +152,13 @@ def markdown(rows: Sequence[dict], host: dict, date: str) -> list[str]:
         f"planner only. {SEEDS_NOTE} Iterations/s is planner iterations over the run's wall "
         "time (physics and cost included). *Suits*: the README says the planner is meant for "
         f"the task, and the bench holds it to at least {MIN_SUCCESS_RATE:.0%} of the seeds "
-        f"({held} of {len(claimed)} such pairs held in this run); in bold, a held pair that "
-        "fell short, or a failure elsewhere.",
+        f"({held} of {len(claimed)} such pairs held); in bold, a held pair that "
+        "fell short, or a failure elsewhere." + kept_note(kept),
         "",
-        "| " + " | ".join(COLUMNS) + " |",
-        "|" + "---|" * len(COLUMNS),
+        *REPORT.table(rows, date, kept),
+        "",
+        END,
     ]
-    lines += ["| " + " | ".join(_cells(r)) + " |" for r in rows]
-    lines += ["", "Success criteria as judged:", ""]
-    lines += [f"- {r['task']} ({r['planner']}): {r['reason']}" for r in rows if r["reason"]]
-    lines += ["", END]
     return lines
 
 
@@ -156,8 +177,16 @@ def main(args) -> int:
     rows = bench_planners(given[0], planners, args.duration, args.iterations,
                           seed_list(args.seed, args.seeds))
     host, date = machine(), time.strftime("%Y-%m-%d")
-    publish(markdown(rows, host, date), 0, args.output, args.json,
-            {"machine": host, "date": date, "runs": rows}, BEGIN, END)
+    for r in rows:
+        r["date"] = date
+    # A run of some tasks or planners keeps the other pairs' results, each with its own date.
+    earlier, kept = REPORT.kept(rows, args.output, args.json,
+                                partial=bool(args.tasks or args.planners))
+    for r in earlier:  # judged by today's claims (rows as written keep their cells)
+        judged(r)
+    merged = sorted(earlier + rows, key=lambda r: _order(REPORT.key(r)))
+    publish(markdown(rows, host, date, kept), len(kept), args.output, args.json,
+            {"machine": host, "date": date, "runs": merged}, BEGIN, END)
     short = [f"{r['planner']} on {r['task']} ({successes_cell(r).strip('*')})"
              for r in rows if r["held"] is False]
     if short:

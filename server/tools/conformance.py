@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from recede.protocol.home import HOME_KEYFRAME, home_key
 from recede.server.engine.agent import Agent
 from recede.server.engine.checks import ResidualError, check_residual
 from recede.server.engine.planners import planner_class
@@ -60,8 +61,7 @@ def check_task(name: str, nthread: int | None = 0) -> Report:
         _require(bool(type(task).__doc__), name, "its Task subclass needs a docstring")
         _require(planner_class(task.spec.agent.planner) is type(agent.planner), name,
                  "the default planner was not built")
-        _require(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "home") >= 0, name,
-                 "needs a keyframe named 'home'")
+        _require(home_key(model) >= 0, name, f"needs a keyframe named '{HOME_KEYFRAME}'")
         for obj, count in [(mujoco.mjtObj.mjOBJ_JOINT, model.njnt),
                            (mujoco.mjtObj.mjOBJ_ACTUATOR, model.nu),
                            (mujoco.mjtObj.mjOBJ_SENSOR, model.nsensor)]:

@@ -8,7 +8,7 @@ policy at the current time (and running the task's transition). The run is synch
 does not advance while the planner thinks, so results do not depend on the machine's speed, and
 the real-time factor (sim time / wall time) says how fast the loop would have to run.
 
-A plant under a remote agent (:class:`recede.client.loop.RemotePlant`, or the Zenoh plant) runs
+A plant under a remote agent (the gRPC or the Zenoh plant of :mod:`recede.server.tools.plants`) runs
 the same loop, but the server plans: its summary (:class:`RemoteSummary`) reports the iterations
 the server actually ran (from its planner statistics before and after the run), per second and
 per control step, and the plant's round trips, rather than the iterations asked for.
@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from recede.server.engine.agent import Agent
 from recede.server.engine.task import ClosedLoopLog, Success
+from recede.server.tools.plants import Plant, ServedPlant
 
 
 @dataclass(frozen=True)
@@ -165,7 +165,8 @@ def seeded_start(agent, seed: int) -> None:
 
     Args:
         agent: the agent, its plant at the start, or a local plant under a remote agent
-            (:class:`recede.client.loop.RemotePlant`, which sends the new state to the server).
+            (:mod:`recede.server.tools.plants`' gRPC plant, which sends the new state to the
+            server).
         seed: the run's seed (the agent's own, by convention).
     """
     if seed == 0:
@@ -175,7 +176,7 @@ def seeded_start(agent, seed: int) -> None:
 
 
 def run_closed_loop(
-    agent: Agent,
+    agent: Plant,
     duration: float,
     iterations_per_step: int = 1,
     progress: Callable[[float, float], None] | None = None,
@@ -184,9 +185,10 @@ def run_closed_loop(
     """Runs the agent's task in closed loop from its current state.
 
     Args:
-        agent: the agent (its plant state is advanced), or a local plant under a remote agent
-            (:class:`recede.client.loop.RemotePlant`: one with ``traffic()`` and
-            ``server_iterations()``, whose summary then says what the server ran).
+        agent: the plant (:class:`~recede.server.tools.plants.Plant`): the engine's agent (its
+            plant state is advanced), or a local plant under a remote agent
+            (:class:`~recede.server.tools.plants.ServedPlant`, whose summary then says what
+            the server ran).
         duration: simulated seconds.
         iterations_per_step: planner iterations per control step.
         progress: called as ``progress(fraction_done, current_cost)`` after each control step.
@@ -224,7 +226,7 @@ def run_closed_loop(
         rows["cost"].append(float(np.dot(agent.config.weights, row)))
         rows["mode"].append(agent.config.params.mode_index)
 
-    remote = callable(getattr(agent, "traffic", None))
+    remote = isinstance(agent, ServedPlant)
     if remote:  # read before the clock starts: these calls are not the loop's
         iterations_before, traffic_before = agent.server_iterations(), agent.traffic()
     start = _time.perf_counter()

@@ -4,11 +4,12 @@ For each task a ``recede serve`` subprocess starts on this machine (loopback gRP
 on a free loopback port), and a local plant of the task runs from its ``home`` keyframe, paced
 to the wall clock, twice, each time with its own agent on that server:
 
-* ``grpc``: :class:`recede.client.loop.RemotePlant` with background planning
+* ``grpc``: :class:`recede.server.tools.plants.grpc_plant.RemotePlant` with background planning
   (``background=True, realtime=True``): SetState and GetPolicy once per control step, the
   policy evaluated at the plant every physics step; what ``recede demo TASK --server ADDRESS
   --background --realtime`` runs.
-* ``zenoh``: :class:`recede.client.bridge.ZenohPlant` (``realtime=True``): the state published
+* ``zenoh``: :class:`~recede.server.tools.plants.zenoh_plant.ZenohPlant` (``realtime=True``):
+  the state published
   on ``in/state`` once per control step, the newest policy from the ``policy`` stream evaluated
   every physics step; what ``recede demo TASK --server ADDRESS --zenoh --realtime`` runs.
 
@@ -38,7 +39,8 @@ Results go to a section of ``BENCHMARKS.md`` (between markers) and a JSON file
 those rows and keeps the others (from the JSON file, else from the markdown section) with the
 dates they ran on; the new rows are marked ``(new)``.
 
-:func:`remote_plant` is the plant setup shared with ``recede demo --server``.
+:func:`recede.server.tools.plants.remote_plant` is the plant setup (shared with ``recede demo
+--server``).
 """
 
 from __future__ import annotations
@@ -46,88 +48,28 @@ from __future__ import annotations
 import bisect
 import collections
 import contextlib
-import json
 import math
 import os
-import re
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from recede.protocol.streams import agent_of
+from recede.server.tools.plants import remote_plant
+from recede.server.tools.report import Report, kept_note, publish
+
 if TYPE_CHECKING:
-    from recede.client.agent import Agent as RemoteAgent
     from recede.client.stream import Streams
     from recede.server.engine.task import Task
 
 TRANSPORTS = ("grpc", "zenoh")
 BEGIN = "<!-- recede bench live: begin -->"
 END = "<!-- recede bench live: end -->"
-
-
-class TransportError(RuntimeError):
-    """The Zenoh side of a remote plant could not be set up (the message says where)."""
-
-
-@contextlib.contextmanager
-def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
-                 connect: str | None = None, config_file: str | None = None,
-                 background: bool = False, realtime: bool = False,
-                 policy: bool = True) -> Iterator:
-    """A local plant of ``task`` under ``client``'s agent, closed (with its session) on exit.
-
-    Args:
-        client: the remote agent.
-        task: the task, built locally.
-        zenoh: exchange states and actions over Zenoh (:class:`recede.client.bridge.ZenohPlant`,
-            the server planning in the background); else gRPC (:class:`RemotePlant`).
-        connect: with ``zenoh``, the endpoint (default: the server's own).
-        config_file: a Zenoh JSON5 config instead of ``connect`` (implies ``zenoh``).
-        background: over gRPC, the server plans continuously.
-        realtime: pace the plant to the wall clock.
-        policy: evaluate the server's policy at the plant (False: ask for every physics step's
-            action, as MJPC's clients do).
-
-    Raises:
-        TransportError: no Zenoh session, or nobody answers at that endpoint.
-    """
-    from recede.client.loop import RemotePlant
-
-    streams = None
-    if zenoh or config_file:
-        import zenoh as zenoh_lib
-
-        from recede.client.bridge import ZenohPlant
-
-        where = (f"--zenoh-config {config_file}" if config_file else
-                 f"--zenoh {connect}" if connect else "--zenoh")
-        try:
-            streams = client.open_streams(connect=connect or None, config_file=config_file)
-        except (RuntimeError, ValueError, zenoh_lib.ZError) as e:
-            raise TransportError(f"{where}: {e}") from e
-        try:
-            plant = ZenohPlant(client, task, streams, realtime=realtime, policy=policy)
-        except TimeoutError as e:  # nobody answers there: a wrong endpoint, most likely
-            streams.close()
-            raise TransportError(f"{where}: {e}") from e
-        except BaseException:
-            streams.close()
-            raise
-    else:
-        plant = RemotePlant(client, task, background=background, realtime=realtime,
-                            policy=policy)
-    try:
-        yield plant
-    finally:
-        try:
-            plant.close()
-        finally:
-            if streams is not None:
-                streams.close()
 
 
 # -- what a run measures ----------------------------------------------------------------------
@@ -416,7 +358,7 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
     load = _load()
     with contextlib.ExitStack() as stack:
         client = stack.enter_context(RemoteAgent(task.name, server_address=address, seed=seed))
-        agent_id = client.stream_key.split("/")[2]
+        agent_id = agent_of(client.stream_key)[1]
         # A gRPC plant has no Zenoh session: the probe's is opened before the plant, whose
         # clock starts when it is made.
         observer = (stack.enter_context(client.open_streams()) if transport == "grpc" else None)
@@ -524,7 +466,6 @@ COLUMNS = ("task", "transport", "planner", "sim (s)", "real-time factor", "itera
            "iterations/control step", "plan age p50 / p99 (ms)", "plan age p99 (iterations)",
            "round trips/physics step", "states sent/physics step", "server CPU (cores)",
            "success", "date")
-NEW = " (new)"
 
 
 def _cells(r: dict) -> list[str]:
@@ -539,35 +480,19 @@ def _cells(r: dict) -> list[str]:
             _fmt(r["states_sent_per_physics_step"], ".2f"), _fmt(r["server_cpu"], ".2f"), verdict]
 
 
-def section_rows(path: Path) -> dict[tuple[str, str], dict]:
-    """The live section's rows as written: ``(task, transport) -> {"cells", "date", "reason"}``."""
-    from recede.server.tools.bench import section_table
-
-    table, body = section_table(path, BEGIN, END)
-    rows = {(row["task"], row["transport"]): {
-                "cells": [row.get(c, "-") for c in COLUMNS[:-1]],
-                "date": row.get("date", "-").removesuffix(NEW), "reason": None}
-            for row in table if "task" in row and "transport" in row}
-    for line in body.splitlines():
-        m = re.match(r"- (\S+) \((\w+)\): (.*)$", line)
-        if m and (m.group(1), m.group(2)) in rows:
-            rows[(m.group(1), m.group(2))]["reason"] = m.group(3)
-    return rows
+REPORT = Report(BEGIN, END, COLUMNS, ("task", "transport"), "runs", _cells)
 
 
 def markdown(rows: Sequence[dict], host: dict, date: str, seed: int = 0,
              kept: Sequence[dict] = ()) -> list[str]:
     """The BENCHMARKS.md section: this run's ``rows``, and ``kept`` rows of earlier runs."""
-    mark = NEW if kept else ""
-    table = [(_cells(r), date + mark, r["reason"]) for r in rows]
-    table += [(r["cells"] if "cells" in r else _cells(r), r.get("date") or "-", r.get("reason"))
-              for r in kept]
-    table.sort(key=lambda t: (t[0][0], t[0][1]))
+    table = [(_cells(r), r.get("reason")) for r in rows]
+    table += [(r["cells"] if "cells" in r else _cells(r), r.get("reason")) for r in kept]
     loads = [r["load_average"] for r in rows if r.get("load_average") is not None]
     load = (f" The 1-minute load average as runs began: {min(loads):.1f} to {max(loads):.1f}."
             if loads else "")
-    ok = {t: sum(1 for c, _, _ in table if c[1] == t and c[-1] == "yes") for t in TRANSPORTS}
-    total = {t: sum(1 for c, _, _ in table if c[1] == t) for t in TRANSPORTS}
+    ok = {t: sum(1 for c, _ in table if c[1] == t and c[-1] == "yes") for t in TRANSPORTS}
+    total = {t: sum(1 for c, _ in table if c[1] == t) for t in TRANSPORTS}
     lines = [
         BEGIN,
         "## Tasks live, in wall-clock real time (`recede bench live`)",
@@ -587,26 +512,22 @@ def markdown(rows: Sequence[dict], host: dict, date: str, seed: int = 0,
         "per physics step, states sent are over either transport; server CPU is the server "
         "process's CPU time over wall time (2.00 = both cores). Target (issue 12): every task "
         "succeeds over both transports."
-        + (f" Rows marked `{NEW.strip()}` ran on this date and machine; the others are kept "
-           "from earlier runs, on the dates shown." if kept else ""),
+        + kept_note(kept),
         "",
         "Succeeded: " + ", ".join(f"{t} {ok[t]} of {total[t]}" for t in TRANSPORTS if total[t])
         + ".",
         "",
-        "| " + " | ".join(COLUMNS) + " |",
-        "|" + "---|" * len(COLUMNS),
+        *REPORT.table(rows, date, kept),
+        "",
+        END,
     ]
-    lines += ["| " + " | ".join([*cells, when]) + " |" for cells, when, _ in table]
-    lines += ["", "Success criteria as judged:", ""]
-    lines += [f"- {cells[0]} ({cells[1]}): {reason}" for cells, _, reason in table if reason]
-    lines += ["", END]
     return lines
 
 
 def main(args) -> int:
     """``recede bench live`` (see ``recede bench live --help``)."""
     from recede.server.engine.registry import task_definitions
-    from recede.server.tools.bench import machine, publish, task_names
+    from recede.server.tools.bench import machine, task_names
 
     given = task_names(args.tasks, "recede bench live")
     if given is None:
@@ -622,18 +543,10 @@ def main(args) -> int:
     host, date = machine(), time.strftime("%Y-%m-%d")
     for r in rows:
         r["date"] = date
-    fresh = {(r["task"], r["transport"]) for r in rows}
+    # A partial run keeps the other runs' results, each with its own date.
     partial = subset or len(transports) < len(TRANSPORTS)
-    earlier = []  # a partial run keeps the other runs' results, each with its own date
-    if partial and args.json and Path(args.json).is_file():
-        last = json.loads(Path(args.json).read_text())
-        earlier = [{**r, "date": r.get("date", last.get("date", "-"))}
-                   for r in last.get("runs", []) if (r["task"], r["transport"]) not in fresh]
-    kept = {}
-    if partial and args.output:
-        kept = {k: r for k, r in section_rows(Path(args.output)).items() if k not in fresh}
-    kept.update({(r["task"], r["transport"]): r for r in earlier})  # the JSON has every field
-    section = markdown(rows, host, date, args.seed, kept=list(kept.values()))
+    earlier, kept = REPORT.kept(rows, args.output, args.json, partial)
+    section = markdown(rows, host, date, args.seed, kept=kept)
     merged = sorted(earlier + rows, key=lambda r: (r["task"], r["transport"]))
     publish(section, len(kept), args.output, args.json,
             {"machine": host, "date": date, "seed": args.seed, "runs": merged}, BEGIN, END)

@@ -23,10 +23,12 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from recede.client.channel import without_fork_handlers
+from recede.protocol.version import package_version
 from recede.server.engine.background import BACKGROUND_RESERVED_CPUS
 from recede.server.engine.mujoco_log import route_mujoco_warnings
 from recede.server.rpc.auth import TokenInterceptor, check_exposure
-from recede.server.rpc.service import AgentService, _version
+from recede.server.rpc.service import AgentService, SerializedResponses
 from recede.v1 import agent_pb2, agent_pb2_grpc
 
 if TYPE_CHECKING:
@@ -143,6 +145,7 @@ def create_server(host: str = "127.0.0.1", port: int = 0, workers: int = 8,
         AddressInUseError: another process listens on the gRPC address or a Zenoh endpoint.
         RuntimeError: the address cannot be bound, or the Zenoh session cannot open.
     """
+    without_fork_handlers()  # a process that serves may still fork (ffmpeg, tests)
     check_exposure(host, tls=tls is not None, token=token is not None, insecure=insecure)
     check_address(host, port)  # before Zenoh opens: a taken gRPC port fails first, and clearly
     streams = None
@@ -186,7 +189,7 @@ def _start(host, port, workers, max_agents, nthread, streams, reserve_cpus, tls=
         health_servicer.set(f"{SERVICE_NAME}/{agent_id}", status)
         return key
 
-    info = agent_pb2.GetServerInfoResponse(version=_version())
+    info = agent_pb2.GetServerInfoResponse(version=package_version())
     if streams is not None:
         settings = streams.info.settings
         info = agent_pb2.GetServerInfoResponse(
@@ -203,7 +206,9 @@ def _start(host, port, workers, max_agents, nthread, streams, reserve_cpus, tls=
                  # gRPC turns SO_REUSEPORT on by default: a second server on a taken port would
                  # bind it too, silently, and the kernel would split the clients between them.
                  ("grpc.so_reuseport", 0)],
-        interceptors=[TokenInterceptor(token)] if token is not None else (),
+        # The token is checked first; GetPolicy's response goes out as serialised once.
+        interceptors=[*([TokenInterceptor(token)] if token is not None else ()),
+                      SerializedResponses()],
     )
     agent_pb2_grpc.add_AgentServicer_to_server(service, server)
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)

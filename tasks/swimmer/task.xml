@@ -8,6 +8,10 @@
     <numeric name="agent_timestep" data="0.02"/>
     <numeric name="ilqg_derivative_skip" data="1"/>
     <numeric name="ilqg_num_rollouts" data="4"/>
+    <!-- For the sampling planners (and iLQS's sampling half): at the default 0.1 the swimmer
+         hovered short of its first target on half the seeds (iLQS on 2 in 10); 0.2 reaches it
+         on 10 in 10 (iLQS 20 in 20). -->
+    <numeric name="sampling_exploration" data="0.2"/>
     <!-- The target moves once the nose is this close (m). -->
     <numeric name="residual_Target radius" data="0.05 0.01 0.2"/>
   </custom>

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,10 +20,8 @@ from recede.protocol.policy import (
     PublishedPolicy,
     SplinePolicy,
 )
+from recede.protocol.state import State
 from recede.v1 import agent_pb2 as pb
-
-if TYPE_CHECKING:
-    from recede.protocol.state import State
 
 
 def tensor(a: np.ndarray) -> pb.Tensor:
@@ -45,6 +43,57 @@ def state_message(state: State) -> pb.State:
         act=state.act.tolist(), mocap_pos=state.mocap_pos.ravel().tolist(),
         mocap_quat=state.mocap_quat.ravel().tolist(), userdata=state.userdata.tolist(),
     )
+
+
+def state_fields_message(time: float | None = None, **fields) -> pb.State:
+    """A State message of some fields (``qpos``, ``qvel``, ``act``, ``mocap_pos``, ...).
+
+    The converse of :func:`state_fields`: fields left out (or None) stay unset, so a SetState
+    of it changes only the fields given.
+
+    Args:
+        time: s (unset if None).
+        **fields: arrays by State field name, of any shape (flattened, as float64).
+    """
+    message = pb.State(**{k: np.asarray(v, dtype=float).ravel().tolist()
+                          for k, v in fields.items() if v is not None})
+    if time is not None:
+        message.time = float(time)
+    return message
+
+
+def state_from_message(message: pb.State) -> State:
+    """The State of a State message (a client's view: unset arrays are empty)."""
+    def values(field, shape: tuple[int, ...] | None = None) -> np.ndarray:
+        out = np.asarray(field, dtype=float)
+        return out.reshape(shape) if shape else out
+
+    return State(
+        time=message.time, qpos=values(message.qpos), qvel=values(message.qvel),
+        act=values(message.act), mocap_pos=values(message.mocap_pos, (-1, 3)),
+        mocap_quat=values(message.mocap_quat, (-1, 4)), userdata=values(message.userdata),
+    )
+
+
+@dataclass(frozen=True)
+class PlannerStats:
+    """Statistics of the last planning iteration (see ``recede.v1.PlannerStats``)."""
+
+    iterations: int
+    best_return: float
+    nominal_return: float
+    improvement: float
+    failed: int
+    iteration_seconds: float
+    phases: dict
+    iterations_per_second: float
+
+
+def stats_from_message(message: pb.PlannerStats) -> PlannerStats:
+    """The PlannerStats of a PlannerStats message."""
+    return PlannerStats(message.iterations, message.best_return, message.nominal_return,
+                        message.improvement, message.failed, message.iteration_seconds,
+                        dict(message.phases), message.iterations_per_second)
 
 
 def state_fields(message: pb.State) -> dict:
@@ -125,6 +174,18 @@ def tensor_bytes(a: np.ndarray) -> bytes:
     return out
 
 
+def field_bytes(message_type, name: str, body: bytes) -> bytes:
+    """A message field holding an already serialised message, as its parent's bytes.
+
+    Args:
+        message_type: the parent message class (e.g. ``GetPolicyResponse``).
+        name: the field (a message field).
+        body: the field's message, serialised.
+    """
+    number = message_type.DESCRIPTOR.fields_by_name[name].number
+    return _varint(number << 3 | 2) + _varint(len(body)) + body
+
+
 def serialize(message, **tensors: np.ndarray) -> bytes:
     """``message`` serialised, with Tensor fields set from arrays by name, fast."""
     fields = message.DESCRIPTOR.fields_by_name
@@ -171,12 +232,6 @@ def policy_bytes(policy: SplinePolicy | FeedbackPolicy, iteration: int = 0,
     raise NotImplementedError(
         f"a {type(policy).__name__} has no recede.v1.Policy message (only spline and feedback "
         "policies do)")
-
-
-def policy_message(policy: SplinePolicy | FeedbackPolicy, iteration: int = 0,
-                   published: float = 0.0) -> pb.Policy:
-    """The :class:`Policy` message of a policy (see :func:`policy_bytes`)."""
-    return pb.Policy.FromString(policy_bytes(policy, iteration, published))
 
 
 def _field(message: pb.Policy, name: str, shape: tuple[int, ...] | None = None) -> np.ndarray:

@@ -69,6 +69,20 @@ def encoding_of(message_type) -> object:
     return zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(message_type.DESCRIPTOR.full_name)
 
 
+def agent_of(key: str) -> tuple[str, str]:
+    """``(server, agent)`` of an agent's key ``recede/<server>/<agent>``.
+
+    The key is an agent's stream key and its liveliness token.
+
+    Raises:
+        ValueError: the key is not an agent's.
+    """
+    parts = str(key).split("/")
+    if len(parts) != 3 or parts[0] != ROOT or not all(parts[1:]):
+        raise ValueError(f"'{key}' is not a recede agent key (recede/<server>/<agent>)")
+    return parts[1], parts[2]
+
+
 def stream_of(key: str) -> tuple[str, str, str]:
     """``(server, agent, stream)`` of a key ``recede/<server>/<agent>/<stream>``."""
     parts = key.split("/")

@@ -19,6 +19,21 @@ from pathlib import Path
 DEFAULT_PORT = 7447
 
 
+def reachable_endpoint(listen: str, grpc_address: str) -> str:
+    """A server's Zenoh listener as a client reaches it.
+
+    A wildcard host (``0.0.0.0``, ``[::]``) becomes the host the client dialled for gRPC.
+
+    Args:
+        listen: the server's Zenoh listen endpoint, e.g. ``tcp/0.0.0.0:7447``.
+        grpc_address: ``host:port`` of the server's gRPC, as the client dialled it.
+    """
+    host = grpc_address.rsplit(":", 1)[0]
+    for anywhere in ("0.0.0.0", "[::]"):
+        listen = listen.replace(f"/{anywhere}:", f"/{host}:")
+    return listen
+
+
 def free_loopback_port() -> int:
     """A TCP port free on 127.0.0.1 right now (Zenoh cannot report the port it picked for 0)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

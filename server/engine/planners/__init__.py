@@ -55,6 +55,7 @@ from recede.server.engine.planners.base import (
     PlanningProblem,
     Policy,
     SamplingBasedPlanner,
+    StampedPolicy,
     Trajectory,
 )
 from recede.server.engine.planners.cross_entropy import CrossEntropyPlanner, CrossEntropySettings
@@ -72,7 +73,7 @@ from recede.server.engine.planners.sample_gradient import (
     SampleGradientSettings,
 )
 from recede.server.engine.planners.sampling import SamplingPlanner, SamplingSettings
-from recede.server.engine.settings import documented, parse_settings, to_numerics
+from recede.server.engine.settings import SettingDoc, documented, parse_settings, to_numerics
 
 log = logging.getLogger("recede.server")
 
@@ -262,8 +263,8 @@ def settings_numerics(cls: type[Planner], settings: Any,
     return out
 
 
-def documented_settings(cls: type[Planner]) -> list[tuple[str, tuple[float, ...], str]]:
-    """``(full name, defaults, doc)`` of every setting a planner reads, shared ones included."""
+def documented_settings(cls: type[Planner]) -> list[SettingDoc]:
+    """Every setting a planner reads (:class:`SettingDoc`), shared ones included."""
     owners = {other.prefix: other for other in PLANNERS.values()}
     out = documented(cls.settings_type, cls.prefix)
     for prefix in cls.shared_prefixes:
@@ -304,6 +305,7 @@ __all__ = [
     "SamplingBasedPlanner",
     "SamplingPlanner",
     "SamplingSettings",
+    "StampedPolicy",
     "Trajectory",
     "planner_class",
     "planner_settings",

@@ -118,6 +118,26 @@ class Trajectory:
 
 
 @dataclass(frozen=True)
+class StampedPolicy:
+    """A published policy with its provenance: one immutable record, swapped in whole.
+
+    Every reader (``GetPolicy``, the Zenoh ``policy`` stream) gets the policy and its stamp
+    together, so none has to match a policy to the iteration that made it.
+
+    Attributes:
+        policy: the policy.
+        iteration: the planner iteration that published it (1-based since the plan started
+            over); 0 for a policy no iteration published (the initial one after a reset or a
+            planner change).
+        published: wall-clock time of publication (``time.time()``, s); 0 with iteration 0.
+    """
+
+    policy: Policy
+    iteration: int
+    published: float
+
+
+@dataclass(frozen=True)
 class IterationStats:
     """What one planning iteration did.
 
@@ -251,12 +271,27 @@ class Planner(abc.ABC):
     @property
     def policy(self) -> Policy:
         """The latest published policy."""
-        return self._policy
+        return self._stamped.policy
 
     @property
     def previous_policy(self) -> Policy:
         """The policy published before the latest (for simulated planning delay)."""
-        return self._previous
+        return self._previous_stamped.policy
+
+    @property
+    def stamped_policy(self) -> StampedPolicy:
+        """The latest published policy with the iteration and time that published it."""
+        return self._stamped
+
+    @property
+    def previous_stamped_policy(self) -> StampedPolicy:
+        """The policy published before the latest, with its stamp."""
+        return self._previous_stamped
+
+    @property
+    def _policy(self) -> Policy:
+        """The current plan, as the planners' iterations read it."""
+        return self._stamped.policy
 
     def best_trajectory(self) -> Trajectory | None:
         """The published plan's trajectory (None before the first successful iteration)."""
@@ -287,7 +322,7 @@ class Planner(abc.ABC):
 
     def _restart(self, policy: Policy) -> None:
         """Starts over from ``policy``: no previous policy, no trajectory, no iterations."""
-        self._policy = self._previous = policy
+        self._stamped = self._previous_stamped = StampedPolicy(policy, 0, 0.0)
         self._best: Trajectory | None = None
         self._candidates: Rollout | None = None
         self._iteration = 0
@@ -300,10 +335,18 @@ class Planner(abc.ABC):
             best: its trajectory.
             candidates: the batch the iteration chose from (for :meth:`candidate_traces`).
         """
-        self._previous = self._policy
+        self._previous_stamped = self._stamped
         self._best = best
         self._candidates = candidates
-        self._policy = policy
+        # Stamped with the iteration it ends (counted by _stats, after this call).
+        self._stamped = StampedPolicy(policy, self._iteration + 1, time.time())
+
+    def _adopt(self, policy: Policy) -> None:
+        """Replaces the current plan without publishing it; its stamp says no iteration made it.
+
+        For a composite planner seeding its parts (iLQS sets its sampling and iLQG plans).
+        """
+        self._stamped = StampedPolicy(policy, 0, 0.0)
 
     def _stats(
         self, t_begin: float, best: float, nominal: float, winner: int, failed: int,

@@ -11,17 +11,20 @@ interpolation matrix from nodes to knot actions. A line search over step sizes
 
 The direction ``delta`` is the negative gradient scaled so that its largest entry, relative to
 its actuator's half control range, is 1: at ``alpha = 1`` some node moves by half its range.
-The same batch also tries each actuator's own part of the direction (``delta`` with the other
-actuators' entries zeroed, rescaled so that its largest entry is its half range) at
-``actuator_steps`` step sizes ``1, 10^-0.5, 10^-1, ...``: a subspace search against gradient
-descent's ill-conditioning, where an actuator with a strongly curved cost (an arm's shoulder,
-which moves the load) sets the full direction's step and a weakly coupled one (its wrist, which
-only turns it) barely moves: the panda's wrist, which alone never turned the box back.
 The gradient is projected first: a node at a bound of its control range whose entry pushes it
 further out gets a zero entry (its clipped step could not move it, and as the largest entry it
 would shrink every other node's step).
 MJPC steps along the raw gradient, whose useful step sizes then depend on the cost's scale (its
 README's known limitation); the scaled direction makes the line search's range fit every task.
+
+The same batch holds ``newton_steps`` Levenberg-Marquardt candidates: with ``H`` the
+Gauss-Newton Hessian of the return in the nodes (from the same derivatives:
+:func:`recede.server.engine.derivatives.return_hessian`), ``delta = -(H + mu I)^-1 g`` in
+half-range units for ``mu = lambda_max 10^-k``, ``k = 0 .. newton_steps - 1``. Steepest descent
+is ill-conditioned where one actuator's cost is strongly curved and another's flat: the panda's
+shoulder, which moves the box, sets the step, and its wrist, which only turns it, barely moves
+(the box ended 27-49 deg off its goal orientation on every seed); the Newton step scales each
+direction by its curvature (10 deg or less). ``newton_steps = 0`` is MJPC's planner.
 """
 
 from __future__ import annotations
@@ -33,7 +36,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from recede.server.engine.cost import evaluate
-from recede.server.engine.derivatives import DerivativeEngine, return_gradient
+from recede.server.engine.derivatives import (
+    DerivativeEngine,
+    Derivatives,
+    return_gradient,
+    return_hessian,
+)
 from recede.server.engine.parameters import CostConfig
 from recede.server.engine.planners.base import (
     IterationStats,
@@ -64,14 +72,10 @@ class GradientSettings:
     fd_centered: bool = setting(False, kind=bool, doc="centred (1) or forward (0) differences")
     min_linesearch_step: float = setting(1e-6, lower=0.0, lower_open=True, upper=1.0,
                                          doc="smallest line-search step (of half the range)")
-    actuator_steps: int = setting(
-        4, kind=int, lower=0, upper=16,
-        doc="step sizes tried along each actuator's own part of the direction "
-        "(1, 10^-0.5, 0.1, ...; 0: the full direction only, as MJPC)")
-
-
-# The most actuators searched along their own directions in one iteration (it bounds the work).
-_MAX_OWN_SEARCHES = 16
+    newton_steps: int = setting(
+        6, kind=int, lower=0, upper=16,
+        doc="Gauss-Newton (Levenberg-Marquardt) candidates per iteration, with damping "
+        "1, 0.1, 0.01, ... of the largest curvature (0: none, as MJPC)")
 
 
 class GradientPlanner(Planner):
@@ -85,8 +89,8 @@ class GradientPlanner(Planner):
 
     @classmethod
     def candidates(cls, settings: GradientSettings, robust=None) -> int:
-        """The line search's steps, and each actuator's own steps for up to 16 actuators."""
-        return settings.trajectories + settings.actuator_steps * _MAX_OWN_SEARCHES
+        """The line search's steps and the Gauss-Newton steps."""
+        return settings.trajectories + settings.newton_steps
 
     def __init__(self, problem: PlanningProblem, settings: GradientSettings,
                  rng: np.random.Generator):
@@ -96,8 +100,8 @@ class GradientPlanner(Planner):
                                   settings.spline_points, settings.representation,
                                   problem.ctrl_lower, problem.ctrl_upper)
         self._steps = line_search_steps(settings.trajectories, settings.min_linesearch_step)
-        # (K,) the step sizes along each actuator's own direction: 1, 10^-0.5, 10^-1, ...
-        self._actuator_steps = 10.0 ** (-0.5 * np.arange(settings.actuator_steps))
+        # (N,) Levenberg-Marquardt damping, relative to the largest curvature: 1, 0.1, ...
+        self._damping = 10.0 ** -np.arange(settings.newton_steps, dtype=float)
         self.reset()
 
     def reset(self, initial_action: np.ndarray | None = None) -> None:
@@ -152,11 +156,11 @@ class GradientPlanner(Planner):
                                phases["nominal"], phases)
         direction = -grad / largest  # the largest node step at alpha = 1 is half its range
 
-        # 3. Line search: every step size in one batch, the actuators' own directions first.
+        # 3. Line search: every step size in one batch, the Gauss-Newton steps first.
         t0 = _time.perf_counter()
         values = np.clip(theta[None] + self._steps[:, None, None] * direction[None], lo, hi)
-        if len(self._actuator_steps):
-            values = np.concatenate([self._actuator_candidates(theta, grad, half_range), values])
+        if len(self._damping):
+            values = np.concatenate([self._newton_candidates(theta, d, grad, half_range), values])
         trial, failed = p.engine.rollout(start, self.knots.actions(values))
         ev = evaluate(terms, config.weights, config.risk, p.task.residuals(trial, config.params),
                       failed)
@@ -170,28 +174,38 @@ class GradientPlanner(Planner):
         return self._stats(t_begin, best, nominal_return, winner, int(ev.failed.sum()),
                            1 + len(values), phases["nominal"] + phases["linesearch"], phases)
 
-    def _actuator_candidates(self, theta: np.ndarray, grad: np.ndarray,
-                             half_range: np.ndarray) -> np.ndarray:
-        """The candidates along each actuator's own part of the direction.
+    def _newton_candidates(self, theta: np.ndarray, d: Derivatives, grad: np.ndarray,
+                           half_range: np.ndarray) -> np.ndarray:
+        """Levenberg-Marquardt steps on the nodes, one per damping value.
+
+        The Gauss-Newton Hessian of the return in the nodes comes from forward sensitivities
+        ``X_{t+1} = A_t X_t + B_t U_t`` (``U_t = dU_t/dtheta``, rows of the spline matrix) and
+        the stage costs' Gauss-Newton Hessians. Nodes whose projected gradient is zero at a
+        bound stay put; the rest solve ``(H + mu I) delta = -g`` in half-range units.
 
         Args:
             theta: ``(S, nu)`` the nominal's nodes.
-            grad: ``(S, nu)`` the (projected) gradient with respect to them.
+            d: the nominal's derivatives.
+            grad: ``(S, nu)`` the projected gradient with respect to the nodes.
             half_range: ``(nu,)`` half of each actuator's control range.
 
         Returns:
-            ``(A * K, S, nu)`` clipped node values: for each of the ``A`` actuators with a
-            non-zero gradient (at most :data:`_MAX_OWN_SEARCHES` of them, those whose gradient
-            is largest relative to their range), ``theta`` with only that actuator's nodes moved
-            along ``-grad``, its largest by ``alpha`` half ranges, for the ``K`` step sizes.
+            ``(N, S, nu)`` clipped node values, one per damping value (none where the
+            Hessian is not finite or no node can move).
         """
-        lo, hi = self.problem.ctrl_lower, self.problem.ctrl_upper
-        largest = np.abs(grad).max(axis=0) / half_range  # (nu,)
-        moving = np.flatnonzero(largest > 0.0)  # (A,)
-        if len(moving) > _MAX_OWN_SEARCHES:  # the actuators whose gradient is largest
-            moving = np.sort(moving[np.argsort(-largest[moving])[:_MAX_OWN_SEARCHES]])
-        own = np.zeros((len(moving),) + theta.shape)  # (A, S, nu)
-        own[np.arange(len(moving)), :, moving] = -grad[:, moving].T / largest[moving, None]
-        steps = self._actuator_steps[None, :, None, None]  # (1, K, 1, 1)
-        values = theta[None, None] + steps * own[:, None]  # (A, K, S, nu)
-        return np.clip(values.reshape((-1,) + theta.shape), lo, hi)
+        p = self.problem
+        H = return_hessian(d, self.knots.matrix)  # (P, P) with P = S nu
+        scale = np.tile(half_range, theta.shape[0])  # (P,) half-range units
+        g = grad.reshape(-1) * scale
+        free = g != 0.0  # projected out at a bound, or without effect
+        if not (free.any() and np.isfinite(H).all()):
+            return np.empty((0,) + theta.shape)
+        Hn = H[np.ix_(free, free)] * np.outer(scale[free], scale[free])
+        curvature, basis = np.linalg.eigh(Hn)
+        curvature = np.maximum(curvature, 0.0)
+        mu = self._damping[:, None] * max(curvature[-1], 1e-12)  # (N, 1)
+        coefficients = -(basis.T @ g[free])[None] / (curvature[None] + mu)  # (N, F)
+        steps = np.zeros((len(mu), theta.size))
+        steps[:, free] = coefficients @ basis.T * scale[free]
+        values = theta.reshape(-1)[None] + steps
+        return np.clip(values.reshape((-1,) + theta.shape), p.ctrl_lower, p.ctrl_upper)

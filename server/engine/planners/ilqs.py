@@ -115,8 +115,8 @@ class ILQSPlanner(Planner):
         theta = np.clip(self._fit @ rollout.ctrl[0, :-1], lo, hi)  # (S, nu)
         nodes = start.time + self.sampling._knots.node_offsets
         # The inner planners are this planner's parts: it sets their plans.
-        self.sampling._policy = SplinePolicy(nodes, theta, self.sampling.settings.representation,
-                                             lo, hi)
+        self.sampling._adopt(SplinePolicy(nodes, theta, self.sampling.settings.representation,
+                                          lo, hi))
         return float(ev.returns[0])
 
     def optimize(self, start: State, config: CostConfig) -> IterationStats:
@@ -148,9 +148,9 @@ class ILQSPlanner(Planner):
         else:
             if previous == SAMPLING:  # iLQG starts from sampling's nominal
                 nodes = start.time + self.sampling._knots.node_offsets
-                self.ilqg._policy = SplinePolicy(nodes, before.actions(nodes),
-                                                 self.sampling.settings.representation,
-                                                 p.ctrl_lower, p.ctrl_upper)
+                self.ilqg._adopt(SplinePolicy(nodes, before.actions(nodes),
+                                              self.sampling.settings.representation,
+                                              p.ctrl_lower, p.ctrl_upper))
             seed = self.ilqg.policy
             g = self.ilqg.optimize(start, config)
             published[ILQG] = self.ilqg.policy is not seed

@@ -1,0 +1,7 @@
+"""``python -m recede.server.tools.cli``: the ``recede`` command."""
+
+import sys
+
+from recede.server.tools.cli import main
+
+sys.exit(main())
