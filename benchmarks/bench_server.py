@@ -27,8 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recede.client import Agent as RemoteAgent
-from recede.client import start_server
+from recede.client import RemoteAgent, start_server
 from recede.server.engine.agent import Agent
 from recede.v1 import agent_pb2 as pb
 

@@ -23,8 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recede.client import Agent as RemoteAgent
-from recede.client import start_server
+from recede.client import RemoteAgent, start_server
 from recede.client.stream import Streams
 from recede.protocol.messages import state_fields_message
 from recede.protocol.streams import OUTPUT_STREAMS

@@ -4,7 +4,7 @@ numpy in, numpy and dataclasses out (never protos); every call carries a deadlin
 error is raised as :class:`AgentError` with its status code. Without a server address the client
 starts a private ``recede serve`` subprocess on a free loopback port and stops it on close. Code
 written for MJPC's client runs as written: ``Agent(task_id, model=mujoco_model)`` sends the model
-compiled (mjb), and :meth:`Agent.best_trajectory` reads as MJPC's dict (``traj["states"]``).
+compiled (mjb), and :meth:`RemoteAgent.best_trajectory` reads as MJPC's dict (``traj["states"]``).
 
     with Agent("cartpole") as agent:
         agent.set_state(qpos=[0.0, 3.1], qvel=[0.0, 0.0])
@@ -48,9 +48,6 @@ from recede.v1 import agent_pb2_grpc
 if TYPE_CHECKING:
     import mujoco
 
-#: What :meth:`Agent.get_policy` and the ``policy`` stream return: the server's policy, evaluable
-#: here (``action(time, state=None)``, ``iteration``, ``published``).
-Policy = PublishedPolicy
 
 DEFAULT_TIMEOUT = 30.0  # seconds per call
 # Seconds to wait for the server at ``server_address`` to answer before raising UNAVAILABLE: a
@@ -155,8 +152,10 @@ def start_server(*args: str, token: str | None = None) -> tuple[subprocess.Popen
     raise RuntimeError(f"recede serve did not start: {''.join(seen)}{log.read()}")
 
 
-class Agent(contextlib.AbstractContextManager):
-    """One agent on a server.
+class RemoteAgent(contextlib.AbstractContextManager):
+    """One agent on a server, seen from a client (the engine's own is :class:`recede.server.Agent`).
+
+    ``recede.client.Agent`` is the same class under MJPC's name for it.
 
     Args:
         task_id: the task to create an agent for (ignored when attaching with ``agent_id``).
@@ -403,7 +402,7 @@ class Agent(contextlib.AbstractContextManager):
             request.time = float(time)
         return np.asarray(self._call("GetAction", request).action)
 
-    def get_policy(self, use_previous_policy: bool = False) -> Policy:
+    def get_policy(self, use_previous_policy: bool = False) -> PublishedPolicy:
         """The agent's current policy, to evaluate here without a round trip per action.
 
         ``policy.action(time, state)`` returns what :meth:`get_action` would for that time and
@@ -557,3 +556,8 @@ class Agent(contextlib.AbstractContextManager):
         """Statistics of the last iteration, and the background planning rate."""
         request = pb.GetPlannerStatsRequest(agent_id=self.agent_id)
         return stats_from_message(self._call("GetPlannerStats", request).stats)
+
+
+#: MJPC's name for :class:`RemoteAgent` (``mujoco_mpc.agent.Agent``): code written for MJPC's Python
+#: client runs with ``from recede.client import Agent``.
+Agent = RemoteAgent

@@ -202,3 +202,28 @@ def test_every_shim_is_one_call_and_listed_here():
         assert [ast.unparse(n) for n in body[1:]] == [
             "from recede.server import _deprecated",
             f"_deprecated.moved(globals(), {', '.join(map(repr, new))})"], old
+
+
+@pytest.mark.parametrize("old, module, new", [
+    ("RemotePlant", "recede.server.tools.plants.grpc_plant", "RemotePlant"),
+    ("ZenohPlant", "recede.server.tools.plants.zenoh_plant", "ZenohPlant"),
+    ("Policy", "recede.client", "PublishedPolicy"),
+])
+def test_the_clients_moved_and_renamed_names(old, module, new):
+    import recede.client
+
+    with pytest.warns(DeprecationWarning, match=rf"recede\.client\.{old} is deprecated.*"
+                                                rf"use {module}\.{new}") as caught:
+        got = getattr(recede.client, old)
+    assert caught[0].filename == __file__
+    assert got is getattr(importlib.import_module(module), new)
+    assert old not in recede.client.__all__
+    with pytest.raises(AttributeError, match="no attribute 'Nothing'"):
+        recede.client.Nothing  # noqa: B018
+
+
+def test_the_clients_agent_is_mjpcs_name_for_remote_agent():
+    import recede.client
+
+    assert recede.client.Agent is recede.client.RemoteAgent
+    assert recede.client.RemoteAgent.__name__ == "RemoteAgent"

@@ -51,12 +51,8 @@ def test_the_client_loads_neither_the_engine_nor_mujoco():
     assert "grpc" in loaded and "recede.protocol.messages" in loaded  # it did load the client
 
 
-def test_the_moved_plants_still_load_from_their_old_names_with_a_warning():
-    import recede.client as c
-
-    for name in ("RemotePlant", "ZenohPlant"):
-        with pytest.warns(DeprecationWarning, match="import it from recede.server.tools.plants"):
-            getattr(c, name)
+def test_the_moved_plants_load_the_engine_only_when_asked_for():
+    # (their warnings: test_deprecated_imports.py)
     loaded = _loaded_after("import warnings; warnings.simplefilter('ignore'); "
                            "import recede.client as c; c.RemotePlant, c.ZenohPlant")
     assert "mujoco" in loaded and "recede.server.tools.plants.zenoh_plant" in loaded

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from conftest import point_xml
 
-from recede.client import Agent as RemoteAgent
+from recede.client import RemoteAgent
 from recede.protocol.state import State
 from recede.protocol.zenoh_config import free_loopback_port, loopback_config
 from recede.server import task_definitions

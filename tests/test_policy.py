@@ -18,9 +18,7 @@ from conftest import make_task, point_xml, policy_message
 from test_derivatives import ARM_XML, ArmTask
 from test_stream import DEADLINE, _wait
 
-from recede.client import Agent as RemoteAgent
-from recede.client import AgentError
-from recede.client.agent import Policy
+from recede.client import AgentError, PublishedPolicy, RemoteAgent
 from recede.client.stream import Streams
 from recede.protocol import messages, quat
 from recede.protocol import policy as shared
@@ -195,7 +193,7 @@ def test_a_feedback_policy_survives_its_message_bit_for_bit(kind):
     assert list(message.layout.quaternion_qpos) == [0] and message.layout.nv == model.nv
     assert list(message.gains.shape) == [5, model.nu, 2 * model.nv + model.na]
     back = messages.policy_from_message(message)
-    assert isinstance(back, Policy) and back.kind == "feedback" and back.uses_state
+    assert isinstance(back, PublishedPolicy) and back.kind == "feedback" and back.uses_state
     assert (back.iteration, back.published, back.nu) == (7, 123.25, model.nu)
     rng = np.random.default_rng(4)
     times = [0.0, 0.3, 0.305, 0.33, 0.38, 0.39, 0.4, 5.0]  # before, on and between knots, after
@@ -341,7 +339,8 @@ def _same(a: np.ndarray, b: np.ndarray) -> None:
     np.testing.assert_allclose(a, b, atol=ACTION_TOL, rtol=0)
 
 
-def _check_against_get_action(agent: RemoteAgent, policy: Policy, previous: Policy,
+def _check_against_get_action(agent: RemoteAgent, policy: PublishedPolicy,
+                              previous: PublishedPolicy,
                               states: list[dict]) -> None:
     nodes = policy.policy.times  # spline nodes, or feedback knots
     for fields in states:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from recede.client.agent import Agent, AgentError
+from recede.client.agent import AgentError, RemoteAgent
 from recede.client.channel import open_channel
 from recede.client.stream import Received, Streams, decode
 from recede.client.viewer.page import Page
@@ -146,7 +146,7 @@ class AgentView:
     def __init__(self, viewer: Viewer, agent_id: str):
         self.viewer = viewer
         self.agent_id = agent_id
-        self.client = Agent(agent_id=agent_id, server_address=viewer.server_address,
+        self.client = RemoteAgent(agent_id=agent_id, server_address=viewer.server_address,
                             **viewer.security)
         try:
             self.model = self.client.get_model()
@@ -521,8 +521,8 @@ class Viewer:
         host: address the page binds (loopback by default).
         port: its port (0: a free one).
         fps: frames a second at most.
-        security: ``Agent`` keywords for the gRPC connection (``token``, ``root_certificates``,
-            ``tls``, ``private_key``, ``certificate_chain``).
+        security: ``RemoteAgent`` keywords for the gRPC connection (``token``,
+            ``root_certificates``, ``tls``, ``private_key``, ``certificate_chain``).
         zenoh_security: ``Streams`` keywords for a secured Zenoh router (``tls_ca``, ``user``,
             ``password``).
 

@@ -351,7 +351,7 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
         seed: the agent's seed.
         progress: a progress bar on stderr (on a terminal).
     """
-    from recede.client.agent import Agent as RemoteAgent
+    from recede.client.agent import RemoteAgent
     from recede.server.tools.demo import ProgressBar, run_closed_loop
 
     span = duration if duration is not None else task.demo_duration

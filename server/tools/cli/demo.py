@@ -121,8 +121,7 @@ def _video(args: argparse.Namespace, plant, duration: float) -> contextlib.Abstr
 def _demo_remote(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from recede.client import Agent as RemoteAgent
-    from recede.client import AgentError
+    from recede.client import AgentError, RemoteAgent
     from recede.server.engine.registry import load_task
     from recede.server.tools.demo import ProgressBar, run_closed_loop, seeded_start
     from recede.server.tools.plants import TransportError, remote_plant

@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     import mujoco
     import numpy as np
 
-    from recede.client.agent import Agent as RemoteAgent
+    from recede.client.agent import RemoteAgent
     from recede.protocol.state import State
     from recede.server.engine.parameters import CostConfig
     from recede.server.engine.task import Task

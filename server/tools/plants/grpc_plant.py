@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from recede.client.agent import Agent as RemoteAgent
+from recede.client.agent import RemoteAgent
 from recede.protocol.home import reset_to_home
 from recede.protocol.state import State
 from recede.server.engine.cost import term_values

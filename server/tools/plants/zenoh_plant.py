@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from recede.client.agent import Agent as RemoteAgent
+from recede.client.agent import RemoteAgent
 from recede.client.stream import Streams
 from recede.protocol.messages import state_fields_message
 from recede.protocol.streams import agent_of
