@@ -160,6 +160,28 @@ def test_frames_are_capped_and_the_newest_state_is_drawn(server):
         wait_until(lambda: abs(cart.position[0] - 0.399) < 1e-9, DEADLINE, "the newest pose")
 
 
+@pytest.mark.parametrize("K, T, ntrace, drawn", [(64, 36, 5, 5), (64, 36, 1, 29), (8, 6, 1, 8)])
+def test_a_plan_draws_a_bounded_number_of_candidate_segments(K, T, ntrace, drawn):
+    # A quadruped's 32 x 5 candidate paths, 15 times a second, were more than a browser drawing
+    # in software could keep up with: the drawn plan fell seconds behind the robot.
+    from recede.client.stream import Traces
+    from recede.client.viewer.app import MAX_CANDIDATE_SEGMENTS, AgentView
+
+    got = {}
+    lines = lambda name: SimpleNamespace(set=lambda segments: got.__setitem__(name, segments))  # noqa: E731
+    view = SimpleNamespace(_best=lines("best"), _candidates=lines("candidates"),
+                           viewer=SimpleNamespace(counters=SimpleNamespace(traces=0)))
+    rng = np.random.default_rng(0)
+    best, candidates = rng.normal(size=(T, ntrace, 3)), rng.normal(size=(K, T, ntrace, 3))
+    AgentView._draw_traces(view, Traces(1, ("trace",) * ntrace, best, candidates))
+    assert got["best"].shape == (ntrace * (T - 1), 2, 3)
+    np.testing.assert_array_equal(got["best"][0], best[:2, 0])  # the first path's first segment
+    assert got["candidates"].shape == (drawn * ntrace * (T - 1), 2, 3)
+    assert len(got["candidates"]) <= max(MAX_CANDIDATE_SEGMENTS, ntrace * (T - 1))
+    np.testing.assert_array_equal(got["candidates"][0], candidates[0, :2, 0])
+    assert view.viewer.counters.traces == 1
+
+
 def test_agents_come_and_go_in_the_selector(server):
     with Agent("cartpole", server_address=server.address) as first, \
             Viewer(server.address, agent_id=first.agent_id, port=0) as viewer:

@@ -38,6 +38,10 @@ from recede.v1 import agent_pb2_grpc
 PLOT_SECONDS = 10.0
 #: Candidate paths drawn per plan at most (the rest are skipped: they only add haze).
 MAX_CANDIDATES = 32
+#: Line segments of candidate paths drawn per plan at most: fewer candidates for tasks with many
+#: trace sensors or knots. A quadruped's 32 x 5 paths (5600 segments, 15 times a second) took a
+#: browser drawing in software longer than they took to arrive, and the drawn plan fell behind.
+MAX_CANDIDATE_SEGMENTS = 1024
 # How often the slower parts of the page refresh (s): plans, charts, controls read over gRPC.
 _TRACES_PERIOD = 1 / 15
 _PLOTS_PERIOD = 0.25
@@ -235,7 +239,9 @@ class AgentView:
                 on_move=self._mover(name), position=positions[body], wxyz=quats[body]))
             self._nodes.append(self._gizmos[i][1])
         eye = centre + size * np.array([1.5, -3.5, 2.2])  # from the front left, above
-        page.camera(eye, centre)
+        # MuJoCo's own free camera's field of view (45 degrees by default): viser's default of
+        # 75 degrees made a quadruped a speck and its plan invisible.
+        page.camera(eye, centre, np.deg2rad(model.vis.global_.fovy))
         # A free-floating robot walks out of any fixed view: the camera follows its first
         # free body (the root of a legged robot, a drone) on the ground plane.
         free = [int(model.jnt_bodyid[j]) for j in range(model.njnt)
@@ -274,17 +280,19 @@ class AgentView:
             self.time = float(state.time)
             positions, quats = self._kinematics.bodies(state.qpos, state.mocap_pos,
                                                        state.mocap_quat)
-            with page.atomic():
-                for b, node in self._bodies.items():
-                    pose = np.concatenate([positions[b], quats[b]])
-                    last = self._sent.get(b)
-                    if last is None or np.max(np.abs(last - pose)) > 1e-6:
-                        node.pose(positions[b], quats[b])
-                        self._sent[b] = pose
-                held = now - _HOLD
-                for i, (name, gizmo) in self._gizmos.items():
-                    if self._changed.get(f"mocap:{name}", 0.0) < held and i < len(state.mocap_pos):
-                        gizmo.pose(state.mocap_pos[i], state.mocap_quat[i])
+            # Not in one atomic group: a page that draws slower than the groups arrive (software
+            # WebGL on a busy machine) applied them one per frame and fell seconds behind the
+            # plan's traces; loose updates are applied as they come, at worst a frame apart.
+            for b, node in self._bodies.items():
+                pose = np.concatenate([positions[b], quats[b]])
+                last = self._sent.get(b)
+                if last is None or np.max(np.abs(last - pose)) > 1e-6:
+                    node.pose(positions[b], quats[b])
+                    self._sent[b] = pose
+            held = now - _HOLD
+            for i, (name, gizmo) in self._gizmos.items():
+                if self._changed.get(f"mocap:{name}", 0.0) < held and i < len(state.mocap_pos):
+                    gizmo.pose(state.mocap_pos[i], state.mocap_quat[i])
             drew = True
         if now - self._last_traces >= _TRACES_PERIOD:
             if self._followed is not None and self._follow.value:
@@ -312,16 +320,17 @@ class AgentView:
 
         best = np.asarray(traces.best)
         candidates = np.asarray(traces.candidates)
-        with self.viewer.page.atomic():
-            self._best.set(segments(best.transpose(1, 0, 2)) if best.ndim == 3
-                           else np.zeros((0, 2, 3)))
-            if candidates.ndim == 4 and len(candidates):
-                step = max(1, len(candidates) // MAX_CANDIDATES)
-                chosen = candidates[::step][:MAX_CANDIDATES]
-                self._candidates.set(segments(chosen.transpose(0, 2, 1, 3).reshape(
-                    -1, chosen.shape[1], 3)))
-            else:
-                self._candidates.set(np.zeros((0, 2, 3)))
+        self._best.set(segments(best.transpose(1, 0, 2)) if best.ndim == 3
+                       else np.zeros((0, 2, 3)))
+        if candidates.ndim == 4 and len(candidates):
+            per_candidate = max(1, (candidates.shape[1] - 1) * candidates.shape[2])
+            most = max(1, min(MAX_CANDIDATES, MAX_CANDIDATE_SEGMENTS // per_candidate))
+            step = max(1, len(candidates) // most)
+            chosen = candidates[::step][:most]
+            self._candidates.set(segments(chosen.transpose(0, 2, 1, 3).reshape(
+                -1, chosen.shape[1], 3)))
+        else:
+            self._candidates.set(np.zeros((0, 2, 3)))
         self.viewer.counters.traces += 1
 
     def _draw_plots(self, now: float) -> None:

@@ -205,12 +205,6 @@ class Page:
         """Browsers connected now."""
         return len(self._server.get_clients())
 
-    @contextlib.contextmanager
-    def atomic(self) -> Iterator[None]:
-        """Changes inside reach the browser together (one frame, no tearing)."""
-        with self._server.atomic():
-            yield
-
     def flush(self) -> None:
         """Sends queued changes now."""
         self._server.flush()
@@ -267,10 +261,14 @@ class Page:
                                            position=tuple(map(float, position)))
         return Node(handle)
 
-    def camera(self, position: Sequence[float], look_at: Sequence[float]) -> None:
-        """Where every open page, and every page opened later, looks from and at (m)."""
-        self._view = (tuple(map(float, position)), tuple(map(float, look_at)))
-        self._server.initial_camera.position, self._server.initial_camera.look_at = self._view
+    def camera(self, position: Sequence[float], look_at: Sequence[float], fov: float) -> None:
+        """Where every open page, and every page opened later, looks from and at (m).
+
+        ``fov`` is the vertical field of view (radians).
+        """
+        self._view = (tuple(map(float, position)), tuple(map(float, look_at)), float(fov))
+        initial = self._server.initial_camera
+        initial.position, initial.look_at, initial.fov = self._view
         for client in self._server.get_clients().values():
             self._aim(client)
 
@@ -278,7 +276,7 @@ class Page:
         # The initial camera alone is not always applied by the page (it keeps viser's own
         # default view), so each page's camera is also set once it has connected.
         if self._view is not None:
-            client.camera.position, client.camera.look_at = self._view
+            client.camera.position, client.camera.look_at, client.camera.fov = self._view
 
     def follow(self, target: Sequence[float]) -> None:
         """Slides every open page's camera so that it looks at ``target`` (x, y) m.

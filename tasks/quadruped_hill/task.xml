@@ -38,6 +38,11 @@
     <framepos name="front_right_foot_position" objtype="site" objname="front_right_foot"/>
     <framepos name="rear_left_foot_position" objtype="site" objname="rear_left_foot"/>
     <framepos name="rear_right_foot_position" objtype="site" objname="rear_right_foot"/>
+    <!-- The feet's plans, drawn by the viewer and videos (the trunk's is inside the trunk). -->
+    <framepos name="trace1" objtype="site" objname="front_left_foot"/>
+    <framepos name="trace2" objtype="site" objname="front_right_foot"/>
+    <framepos name="trace3" objtype="site" objname="rear_left_foot"/>
+    <framepos name="trace4" objtype="site" objname="rear_right_foot"/>
   </sensor>
 
   <keyframe>
