@@ -91,6 +91,18 @@ MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
                           ("test_planners", "test_planner_seam", "test_agent")),
     "planners.gradient": ("server/engine/planners/gradient.py", ("test_gradient", "test_planners")),
     "planners.ilqg": ("server/engine/planners/ilqg.py", ("test_ilqg", "test_planners")),
+    "planners.ilqs": ("server/engine/planners/ilqs.py",
+                      ("test_planner_family", "test_planners", "test_planner_seam")),
+    "planners.cross_entropy": ("server/engine/planners/cross_entropy.py",
+                               ("test_planner_family", "test_planners", "test_robust")),
+    "planners.sample_gradient": ("server/engine/planners/sample_gradient.py",
+                                 ("test_planner_family", "test_planners")),
+    "planners.mppi": ("server/engine/planners/mppi.py",
+                      ("test_planner_family", "test_planners", "test_robust")),
+    "planners.robust": ("server/engine/planners/robust.py",
+                        ("test_robust", "test_planner_family", "test_planners")),
+    "planners.robust_sampling": ("server/engine/planners/robust_sampling.py",
+                                 ("test_planner_family", "test_robust", "test_planners")),
     "agent": ("server/engine/agent.py",
               ("test_agent", "test_planners", "test_wire", "test_service")),
     "planning": ("server/engine/planning.py", ("test_agent", "test_planners", "test_service")),
@@ -102,6 +114,7 @@ MODULES: dict[str, tuple[str, tuple[str, ...]]] = {
     # only with --per-mutant all (slow: every Zenoh test per mutant); the adapter's own tests run
     # it in process.
     "stream": ("server/streaming/server.py", ("test_stream_adapter",)),
+    "payloads": ("server/streaming/payloads.py", ("test_stream_adapter", "test_wire")),
     # What the client shares with the server (recede.protocol).
     "protocol.policy": ("proto/recede/protocol/policy.py",
                         ("test_policy", "test_spline", "test_ilqg", "test_planners")),

@@ -30,6 +30,7 @@ from recede.server.engine.agent import Agent
 from recede.server.engine.registry import task_definitions
 from recede.server.engine.rollout import available_cpus
 from recede.server.tools.demo import START_QVEL_STD, ProgressBar, run_closed_loop, seeded_start
+from recede.server.tools.exit_codes import EXIT_FAILED, EXIT_USAGE
 from recede.server.tools.report import Report, kept_note, publish
 
 BEGIN = "<!-- recede bench tasks: begin -->"
@@ -271,7 +272,7 @@ def main(args) -> int:
     """``recede bench tasks`` (see ``recede bench tasks --help``)."""
     given = task_names(args.tasks, "recede bench")
     if given is None:
-        return 2
+        return EXIT_USAGE
     names = given[0]
     rows = bench_tasks(names or None, args.duration, args.iterations,
                        seed_list(args.seed, args.seeds))
@@ -285,4 +286,4 @@ def main(args) -> int:
     publish(section, len(kept), args.output, args.json,
             {"machine": host, "date": date, "tasks": merged}, BEGIN, END)
     failed = [r["task"] for r in rows if r["success"] is False]
-    return 1 if failed else 0
+    return EXIT_FAILED if failed else 0

@@ -34,6 +34,7 @@ from recede.server.tools.bench import (
     summarise,
     task_names,
 )
+from recede.server.tools.exit_codes import EXIT_FAILED, EXIT_USAGE
 from recede.server.tools.report import Report, kept_note, publish
 
 BEGIN = "<!-- recede bench planners: begin -->"
@@ -167,12 +168,12 @@ def main(args) -> int:
     given = task_names(args.tasks, "recede bench planners") if args.tasks else (
         list(DEFAULT_TASKS), [])
     if given is None:
-        return 2
+        return EXIT_USAGE
     unknown = [p for p in args.planners if p.lower() not in PLANNERS]
     if unknown:
         print(f"recede bench planners: unknown planner(s) {', '.join(unknown)}; planners: "
               f"{', '.join(sorted(PLANNERS))}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     planners = [p.lower() for p in args.planners] or None
     rows = bench_planners(given[0], planners, args.duration, args.iterations,
                           seed_list(args.seed, args.seeds))
@@ -192,4 +193,4 @@ def main(args) -> int:
     if short:
         print(f"recede bench planners: below {MIN_SUCCESS_RATE:.0%} where the README says the "
               f"planner suits the task: {', '.join(short)}", file=sys.stderr)
-    return 1 if short else 0
+    return EXIT_FAILED if short else 0

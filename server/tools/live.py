@@ -60,6 +60,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from recede.protocol.streams import agent_of
+from recede.server.tools.exit_codes import EXIT_FAILED, EXIT_USAGE
 from recede.server.tools.plants import remote_plant
 from recede.server.tools.report import Report, kept_note, publish
 
@@ -531,7 +532,7 @@ def main(args) -> int:
 
     given = task_names(args.tasks, "recede bench live")
     if given is None:
-        return 2
+        return EXIT_USAGE
     # A path: the plant loads its tasks here, the server there.
     names = given[0] or sorted(task_definitions())
     server_args = [arg for path in given[1] for arg in ("--tasks", path)]
@@ -553,4 +554,4 @@ def main(args) -> int:
     failed = [f"{r['task']} ({r['transport']})" for r in rows if r["success"] is False]
     if failed:
         print(f"recede bench live: failed: {', '.join(failed)}", file=sys.stderr)
-    return 1 if failed else 0
+    return EXIT_FAILED if failed else 0

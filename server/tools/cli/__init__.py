@@ -1,7 +1,7 @@
 """The ``recede`` command line: one module per command, one table of exit codes.
 
 ``build_parser`` gathers each command module's ``add(sub)``; each command's ``run`` returns its
-exit code (:mod:`recede.server.tools.cli.exit_codes`).
+exit code (:mod:`recede.server.tools.exit_codes`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from recede.protocol.version import package_version
 from recede.server.engine.errors import RecedeError
 from recede.server.engine.spec import TaskSpecError
 from recede.server.tools.cli import bench, demo, health, serve, tasks, view, watch
-from recede.server.tools.cli.exit_codes import (
+from recede.server.tools.exit_codes import (
     EXIT_CODES,
     EXIT_FAILED,
     EXIT_INTERRUPTED,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from recede.server.tools.cli.exit_codes import EXIT_USAGE
+from recede.server.tools.exit_codes import EXIT_USAGE
 
 
 def add(sub: argparse._SubParsersAction) -> None:

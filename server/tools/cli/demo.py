@@ -7,7 +7,6 @@ import contextlib
 import json
 import sys
 
-from recede.server.tools.cli.exit_codes import EXIT_FAILED, EXIT_USAGE
 from recede.server.tools.cli.options import (
     ENDPOINT,
     client_security,
@@ -18,6 +17,7 @@ from recede.server.tools.cli.options import (
     zenoh_words,
 )
 from recede.server.tools.cli.view import missing_viser
+from recede.server.tools.exit_codes import EXIT_FAILED, EXIT_USAGE
 
 
 def add(sub: argparse._SubParsersAction) -> None:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from recede.server.tools.cli.exit_codes import EXIT_FAILED, EXIT_USAGE
 from recede.server.tools.cli.options import client_security, client_security_options, usage_error
+from recede.server.tools.exit_codes import EXIT_FAILED, EXIT_USAGE
 
 
 def add(sub: argparse._SubParsersAction) -> None:

@@ -8,7 +8,7 @@ import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
-from recede.server.tools.cli.exit_codes import EXIT_USAGE
+from recede.server.tools.exit_codes import EXIT_USAGE
 
 
 def parse_set(items: Sequence[str]) -> dict[str, list[float]]:

@@ -7,8 +7,8 @@ import sys
 
 from recede.server.engine.background import BACKGROUND_RESERVED_CPUS
 from recede.server.rpc.client_models import DEFAULT_MAX_MODEL_MIB, MIB
-from recede.server.tools.cli.exit_codes import EXIT_USAGE
 from recede.server.tools.cli.options import server_security, task_paths
+from recede.server.tools.exit_codes import EXIT_USAGE
 
 
 def add(sub: argparse._SubParsersAction) -> None:

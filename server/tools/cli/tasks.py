@@ -7,8 +7,8 @@ import traceback
 
 from recede.server.engine.errors import RecedeError
 from recede.server.engine.spec import TaskSpecError
-from recede.server.tools.cli.exit_codes import EXIT_FAILED
 from recede.server.tools.cli.options import task_paths
+from recede.server.tools.exit_codes import EXIT_FAILED
 
 
 def add(sub: argparse._SubParsersAction) -> None:

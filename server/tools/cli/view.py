@@ -9,8 +9,8 @@ import sys
 import threading
 from collections.abc import Iterator
 
-from recede.server.tools.cli.exit_codes import EXIT_USAGE
 from recede.server.tools.cli.options import client_security, client_security_options
+from recede.server.tools.exit_codes import EXIT_USAGE
 
 
 def add(sub: argparse._SubParsersAction) -> None:

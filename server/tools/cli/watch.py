@@ -7,7 +7,7 @@ import sys
 import time as _time
 from pathlib import Path
 
-from recede.server.tools.cli.exit_codes import EXIT_USAGE
+from recede.server.tools.exit_codes import EXIT_USAGE
 
 
 def add(sub: argparse._SubParsersAction) -> None:
