@@ -222,6 +222,27 @@ def test_planning_model_uses_agent_timestep_and_integrator():
     assert agent.model.opt.timestep == 0.01  # the plant keeps its own
 
 
+def test_planning_model_solver_settings_coarsen_the_copy_only():
+    task = make_task(point_xml())
+    plain = Agent(task)
+    assert (plain.planning_model.opt.iterations, plain.planning_model.opt.ls_iterations) == (
+        task.model.opt.iterations, task.model.opt.ls_iterations)  # 0: the model's own
+    agent = Agent(task, settings={"agent_solver_iterations": 2, "agent_ls_iterations": 3})
+    assert (agent.planning_model.opt.iterations, agent.planning_model.opt.ls_iterations) == (2, 3)
+    assert (agent.model.opt.iterations, agent.model.opt.ls_iterations) == (
+        task.model.opt.iterations, task.model.opt.ls_iterations)  # the plant keeps its own
+    # The planner rolls out the coarse copy, and a later change of them is applied.
+    assert agent.planner.problem.model.opt.iterations == 2
+    agent.set_planner("sampling", {"agent_solver_iterations": 1})
+    assert agent.planner.problem.model.opt.iterations == 1
+    assert agent.planner.problem.model.opt.ls_iterations == task.model.opt.ls_iterations
+    for bad, message in [({"agent_solver_iterations": -1}, "agent_solver_iterations' must be >= 0"),
+                         ({"agent_ls_iterations": 1.5}, "agent_ls_iterations' must be an integer"),
+                         ({"agent_solver_iterations": 1001}, "must be <= 1000")]:
+        with pytest.raises(InvalidArgumentError, match=message):
+            Agent(task, settings=bad)
+
+
 def test_actions_readable_while_planning(agent):
     # GetAction never waits for a running iteration: read actions while another thread plans.
     agent.planner_step()

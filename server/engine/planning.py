@@ -166,6 +166,10 @@ def build_planning(
     planning_model.opt.timestep = agent_settings.timestep
     if agent_settings.integrator >= 0:
         planning_model.opt.integrator = agent_settings.integrator
+    if agent_settings.solver_iterations:
+        planning_model.opt.iterations = agent_settings.solver_iterations
+    if agent_settings.ls_iterations:
+        planning_model.opt.ls_iterations = agent_settings.ls_iterations
     if agent_settings.differentiable == 1 or (
         agent_settings.differentiable == -1 and cls.differentiable
     ):

@@ -199,6 +199,19 @@ class AgentSettings:
         doc="soften contacts in the planning model (solimp[0] = 0), as MJPC; derivative "
         "planners default on",
     )
+    # A cheaper planning model: the constraint solver of the copy the planner rolls out (the
+    # plant keeps the task's). Fewer iterations stop the solver before it converges, which costs
+    # accuracy only in contact-rich states; 0 keeps the model's own opt values.
+    solver_iterations: int = setting(
+        0, kind=int, lower=0, upper=1000,
+        doc="constraint-solver iterations of the planning model (opt.iterations; 0 keeps the "
+        "model's)",
+    )
+    ls_iterations: int = setting(
+        0, kind=int, lower=0, upper=1000,
+        doc="line-search iterations of the planning model's solver (opt.ls_iterations; 0 "
+        "keeps the model's)",
+    )
 
     @property
     def horizon_steps(self) -> int:

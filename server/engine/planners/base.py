@@ -53,7 +53,8 @@ class PlanningProblem:
 
     Attributes:
         task: the task (residual and cost terms).
-        model: the planning model (``agent_timestep`` and ``agent_integrator`` applied).
+        model: the planning model (``agent_timestep``, ``agent_integrator`` and the solver's
+            ``agent_solver_iterations`` and ``agent_ls_iterations`` applied).
         engine: the rollout engine over ``model``.
         horizon_steps: knots ``T`` per trajectory.
         ctrl_lower: ``(nu,)`` lower action bounds.
