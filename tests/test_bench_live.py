@@ -73,6 +73,9 @@ def test_a_live_run_over_both_transports_records_sane_values(first_run):
             # Only the state, published once per control step; in real time nothing waits.
             assert r["rpcs"] == 0 and r["round_trips"] == 0 and r["states_sent"] == steps, r
         assert r["states_sent_per_physics_step"] == pytest.approx(1.0)
+        # One slowdown, real time: the row is that run; it needs 1 if it succeeded.
+        assert r["slowdown"] == 1.0 and r["slowdowns_tried"] == [1.0], r
+        assert r["needs"] == (1.0 if r["success"] else None), r
 
 
 def test_the_section_has_both_rows_and_the_verdicts(first_run):
@@ -108,12 +111,35 @@ def test_a_run_that_fails_exits_1_and_keeps_the_other_rows(first_run, capsys):
     assert runs["zenoh"] == next(r for r in first_run.data["runs"] if r["transport"] == "zenoh")
 
 
+def test_slowdowns_are_tried_in_turn_until_one_succeeds(tmp_path, capsys):
+    # Too short to succeed at any pace: each slowdown is tried, smallest first, and the row is
+    # the last run, paced at 1/2 of real time.
+    md, js = tmp_path / "B.md", tmp_path / "l.json"
+    code = main(["bench", "live", "--tasks", "particle", "--transport", "grpc", "--duration",
+                 str(TOO_SHORT_S), "--slowdown", "2", "1", "--output", str(md), "--json",
+                 str(js)])
+    assert code == 1
+    assert "at 1/S of real time for the first S of 1, 2 that succeeds" in capsys.readouterr().err
+    (r,) = json.loads(js.read_text())["runs"]
+    assert r["slowdowns_tried"] == [1.0, 2.0] and r["slowdown"] == 2.0 and r["needs"] is None
+    assert r["realtime_factor"] <= (1 + REALTIME_SLACK) / 2, r
+    assert r["wall_time"] >= 2 * TOO_SHORT_S * 0.95, r
+    cells = live.REPORT.section_rows(md)[("particle", "grpc")]["cells"]
+    assert cells[live.COLUMNS.index("slowdown needed")] == "> 2"
+    # A row that succeeded at S says S; one from before slowdowns existed ran at 1.
+    assert live._needs({"success": True, "slowdown": 1.5, "slowdowns_tried": [1, 1.5]}) == "1.5"
+    assert live._needs({"success": True}) == "1" and live._needs({"success": False}) == "> 1"
+    assert main(["bench", "live", "--slowdown", "0", "--output", "", "--json", ""]) == 2
+    assert "--slowdown 0: expected numbers > 0" in capsys.readouterr().err
+
+
 def test_help_documents_the_options(capsys):
     with pytest.raises(SystemExit) as done:
         main(["bench", "live", "--help"])
     assert done.value.code == 0
     text = capsys.readouterr().out
     for option in ("--tasks", "--transport", "--duration", "--output", "--json", "--seed",
+                   "--slowdown",
                    "grpc", "zenoh", "both", "benchmarks/results/live.json"):
         assert option in text, option
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()

@@ -127,6 +127,28 @@ def test_demo_realtime_option(server, tmp_path):
     assert remote["round_trips_per_control_step"] == pytest.approx(3)
 
 
+# With --slowdown S the plant runs at 1/S of real time; it may fall further behind on a loaded
+# machine but never run ahead of that (the same slack as real time's, scaled).
+SLOWDOWN = 2.0
+
+
+def test_demo_slowdown_option(server, tmp_path, capsys):
+    _, address = server
+    code, data = _demo_json(tmp_path, "particle", "--server", address, "--background",
+                            "--realtime", "--slowdown", str(SLOWDOWN),
+                            "--duration", str(TOO_SHORT_S))
+    assert code == 1 and data["sim_time"] == pytest.approx(TOO_SHORT_S)
+    assert "at 1/2 of real time" in capsys.readouterr().err
+    assert data["realtime_factor"] <= (1.0 + REALTIME_SLACK) / SLOWDOWN, data
+    assert data["wall_time"] >= SLOWDOWN * TOO_SHORT_S * 0.95, data
+    # Usage errors: not a number > 0, or not paced (no --realtime), name the option.
+    for args, words in ((["--realtime", "--slowdown", "0"], "--slowdown 0: expected a number > 0"),
+                        (["--realtime", "--slowdown", "nan"], "expected a number > 0"),
+                        (["--slowdown", "2"], "--slowdown needs --realtime")):
+        assert main(["demo", "particle", "--server", address, "--duration", "0.1", *args]) == 2
+        assert words in capsys.readouterr().err
+
+
 def _peer_config(path: Path, connect: str) -> Path:
     """A Zenoh peer config that connects to ``connect`` only, listens nowhere, scouts nothing."""
     path.write_text(
@@ -179,14 +201,16 @@ def test_demo_zenoh_config_option(tmp_path):
     assert "--zenoh-config needs --server ADDRESS" in alone.stderr
 
 
-@pytest.mark.parametrize("flags", [["--realtime"], ["--background"], ["--zenoh", "--realtime"]])
+@pytest.mark.parametrize("flags", [["--realtime"], ["--background"], ["--zenoh", "--realtime"],
+                                   ["--slowdown", "2"]])
 def test_remote_only_demo_options_need_a_server(flags):
     # A local demo is synchronous: pacing or background planning there would be ignored, so
     # asking for it is a usage error rather than a silent no-op.
     out = subprocess.run(CLI + ["demo", "particle", "--duration", "0.1"] + flags,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2, out.stderr
-    assert " and ".join(flags) in out.stderr and "--server ADDRESS" in out.stderr
+    named = " and ".join(f for f in flags if f.startswith("--"))  # the options, not values
+    assert named in out.stderr and "--server ADDRESS" in out.stderr
 
 
 # -- recede serve --------------------------------------------------------------------------------

@@ -321,8 +321,9 @@ class _Instrumented:
 # -- one run, one task, the bench ----------------------------------------------------------------
 
 
-def _error_row(task: str, transport: str, error: BaseException) -> dict:
-    return {"task": task, "transport": transport, "planner": "-", "success": False,
+def _error_row(task: str, transport: str, error: BaseException, slowdown: float = 1.0) -> dict:
+    return {"task": task, "transport": transport, "planner": "-", "slowdown": slowdown,
+            "success": False,
             "reason": f"error: {type(error).__name__}: {error}", "sim_time": 0.0,
             "wall_time": 0.0, "realtime_factor": None, "control_timestep": None,
             "physics_steps": 0, "iterations": None, "iterations_per_second": None,
@@ -340,7 +341,8 @@ def _load() -> float | None:
 
 
 def live_run(address: str, server_pid: int, task: Task, transport: str,
-             duration: float | None = None, seed: int = 0, progress: bool = True) -> dict:
+             duration: float | None = None, seed: int = 0, progress: bool = True,
+             slowdown: float = 1.0) -> dict:
     """One real-time run of ``task`` against the server at ``address``; returns its row.
 
     Args:
@@ -351,6 +353,8 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
         duration: sim seconds (default: the task's ``demo_duration``).
         seed: the agent's seed.
         progress: a progress bar on stderr (on a terminal).
+        slowdown: run the plant at ``1 / slowdown`` of real time (S times the planning time
+            per simulated second).
     """
     from recede.client.agent import RemoteAgent
     from recede.server.tools.demo import ProgressBar, run_closed_loop
@@ -364,7 +368,8 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
         # clock starts when it is made.
         observer = (stack.enter_context(client.open_streams()) if transport == "grpc" else None)
         plant = stack.enter_context(remote_plant(client, task, zenoh=transport == "zenoh",
-                                                 background=True, realtime=True))
+                                                 background=True, realtime=True,
+                                                 slowdown=slowdown))
         probe = stack.enter_context(contextlib.closing(
             plan_age_probe(plant, observer or plant.streams, agent_id, transport)))
         calls = _Calls()
@@ -377,7 +382,8 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
         cpu0, wall0 = process_cpu_seconds(server_pid), time.perf_counter()
         calls.active = True
         driven = _Instrumented(plant, calls, probe)
-        bar = ProgressBar(label=f"{task.name:<15} {transport:<5} ") if progress else None
+        pace = f" 1/{slowdown:g}" if slowdown != 1.0 else ""
+        bar = ProgressBar(label=f"{task.name:<15} {transport:<5}{pace} ") if progress else None
         result = run_closed_loop(driven, span, 1, progress=bar)
         calls.active = False
         cpu1, wall1 = process_cpu_seconds(server_pid), time.perf_counter()
@@ -389,6 +395,7 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
     physics = max(1, driven.physics_steps)
     return {
         "task": result.task, "transport": transport, "planner": result.planner,
+        "slowdown": slowdown,
         "success": None if result.success is None else bool(result.success.success),
         "reason": None if result.success is None else result.success.reason,
         "sim_time": result.sim_time, "wall_time": result.wall_time,
@@ -413,7 +420,9 @@ def progress_line(r: dict) -> str:
     """One run's result in a line."""
     age = r["plan_age"]
     verdict = "-" if r["success"] is None else ("yes" if r["success"] else "NO")
-    return (f"  {r['task']} {r['transport']}: {_fmt(r['realtime_factor'], '.2f')}x real time, "
+    pace = f" at 1/{r['slowdown']:g}" if r.get("slowdown", 1.0) != 1.0 else ""
+    return (f"  {r['task']} {r['transport']}{pace}: {_fmt(r['realtime_factor'], '.2f')}x real "
+            "time, "
             f"{_fmt(r['iterations_per_second'], '.0f')} it/s "
             f"({_fmt(r['iterations_per_control_step'], '.2f')}/control step), plan age p50/p99 "
             f"{_fmt(age['p50_ms'], '.1f')}/{_fmt(age['p99_ms'], '.1f')} ms, "
@@ -424,8 +433,12 @@ def progress_line(r: dict) -> str:
 
 def bench_live(names: Sequence[str], transports: Sequence[str] = TRANSPORTS,
                duration: float | None = None, seed: int = 0, server_args: Sequence[str] = (),
-               progress: bool = True) -> list[dict]:
+               progress: bool = True, slowdowns: Sequence[float] = (1.0,)) -> list[dict]:
     """Runs each task live over each transport, one server subprocess per task; the rows.
+
+    With several ``slowdowns`` each task and transport runs at each in turn until it succeeds:
+    its row is the first successful run (or the last one), with ``slowdowns_tried`` and
+    ``needs``, the smallest slowdown that succeeded (None: none did).
 
     Args:
         names: the tasks.
@@ -434,6 +447,7 @@ def bench_live(names: Sequence[str], transports: Sequence[str] = TRANSPORTS,
         seed: the agents' seed.
         server_args: more ``recede serve`` options (e.g. ``--tasks PATH``).
         progress: progress bars and a line per run on stderr.
+        slowdowns: the plant's slowdowns to try, in order (1: real time).
     """
     from recede.client.agent import start_server
     from recede.server.engine.registry import load_task
@@ -444,13 +458,21 @@ def bench_live(names: Sequence[str], transports: Sequence[str] = TRANSPORTS,
         proc, address = start_server(*server_args)
         try:
             for transport in transports:
-                try:
-                    row = live_run(address, proc.pid, task, transport, duration, seed, progress)
-                except Exception as e:  # a run that broke: a failed row saying why; go on
-                    row = _error_row(task.name, transport, e)
+                tried = []
+                for slowdown in slowdowns:
+                    try:
+                        row = live_run(address, proc.pid, task, transport, duration, seed,
+                                       progress, slowdown)
+                    except Exception as e:  # a run that broke: a failed row saying why; go on
+                        row = _error_row(task.name, transport, e, slowdown)
+                    tried.append(slowdown)
+                    if progress:
+                        print(progress_line(row), file=sys.stderr, flush=True)
+                    if row["success"] is not False:
+                        break
+                row["slowdowns_tried"] = tried
+                row["needs"] = row["slowdown"] if row["success"] else None
                 rows.append(row)
-                if progress:
-                    print(progress_line(row), file=sys.stderr, flush=True)
         finally:
             proc.terminate()
             try:
@@ -463,17 +485,29 @@ def bench_live(names: Sequence[str], transports: Sequence[str] = TRANSPORTS,
 
 # -- the section and the JSON file --------------------------------------------------------------
 
-COLUMNS = ("task", "transport", "planner", "sim (s)", "real-time factor", "iterations/s",
+COLUMNS = ("task", "transport", "planner", "slowdown needed", "sim (s)", "real-time factor",
+           "iterations/s",
            "iterations/control step", "plan age p50 / p99 (ms)", "plan age p99 (iterations)",
            "round trips/physics step", "states sent/physics step", "server CPU (cores)",
            "success", "date")
+
+
+def _needs(r: dict) -> str:
+    """The smallest slowdown that succeeded; ``> S`` past the largest tried.
+
+    Rows from before slowdowns existed ran at 1.
+    """
+    tried = r.get("slowdowns_tried") or [r.get("slowdown", 1.0)]
+    if r["success"] is None:
+        return "-"
+    return f"{r.get('slowdown', 1.0):g}" if r["success"] else f"> {max(tried):g}"
 
 
 def _cells(r: dict) -> list[str]:
     """A run's cells, :data:`COLUMNS` but the date."""
     age = r["plan_age"]
     verdict = "-" if r["success"] is None else ("yes" if r["success"] else "**no**")
-    return [r["task"], r["transport"], r["planner"], f"{r['sim_time']:.2f}",
+    return [r["task"], r["transport"], r["planner"], _needs(r), f"{r['sim_time']:.2f}",
             _fmt(r["realtime_factor"], ".2f"), _fmt(r["iterations_per_second"], ".0f"),
             _fmt(r["iterations_per_control_step"], ".2f"),
             f"{_fmt(age['p50_ms'], '.1f')} / {_fmt(age['p99_ms'], '.1f')}",
@@ -511,8 +545,11 @@ def markdown(rows: Sequence[dict], host: dict, date: str, seed: int = 0,
         "in iterations is measured over zenoh only, else `-`); "
         "round trips are gRPC calls (and Zenoh answers the plant waited for, none in real time) "
         "per physics step, states sent are over either transport; server CPU is the server "
-        "process's CPU time over wall time (2.00 = both cores). Target (issue 12): every task "
-        "succeeds over both transports."
+        "process's CPU time over wall time (2.00 = both cores). Slowdown needed: the smallest "
+        "slowdown S tried (the plant at 1/S of real time, S times the planning time per "
+        "simulated second: the speed of machine the task needs) at which the run succeeded, "
+        "`> S` when none did; the row is that run. Target (issue 12): every task succeeds over "
+        "both transports."
         + kept_note(kept),
         "",
         "Succeeded: " + ", ".join(f"{t} {ok[t]} of {total[t]}" for t in TRANSPORTS if total[t])
@@ -538,9 +575,19 @@ def main(args) -> int:
     server_args = [arg for path in given[1] for arg in ("--tasks", path)]
     subset = bool(args.tasks)
     transports = TRANSPORTS if args.transport == "both" else (args.transport,)
-    print(f"recede bench live: {len(names)} task(s) over {' and '.join(transports)}, in real "
-          f"time, a server subprocess per task", file=sys.stderr)
-    rows = bench_live(names, transports, args.duration, args.seed, server_args)
+
+    slowdowns = sorted(set(args.slowdown))
+    if any(not (math.isfinite(x) and x > 0) for x in slowdowns):
+        print(f"recede bench live: --slowdown {' '.join(f'{x:g}' for x in args.slowdown)}: "
+              "expected numbers > 0 (1 is real time)", file=sys.stderr)
+        return EXIT_USAGE
+    pace = ("in real time" if slowdowns == [1.0] else
+            "at 1/S of real time for the first S of " + ", ".join(f"{x:g}" for x in slowdowns)
+            + " that succeeds")
+    print(f"recede bench live: {len(names)} task(s) over {' and '.join(transports)}, {pace}, "
+          "a server subprocess per task", file=sys.stderr)
+    rows = bench_live(names, transports, args.duration, args.seed, server_args,
+                      slowdowns=slowdowns)
     host, date = machine(), time.strftime("%Y-%m-%d")
     for r in rows:
         r["date"] = date

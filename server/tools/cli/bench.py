@@ -46,6 +46,11 @@ def add(sub: argparse._SubParsersAction) -> None:
     lv.add_argument("--duration", type=float,
                     help="sim seconds per run (default: the task's demo duration)")
     lv.add_argument("--seed", type=int, default=0, help="the agents' random seed (default 0)")
+    lv.add_argument("--slowdown", type=float, nargs="+", default=[1.0], metavar="S",
+                    help="run the plant at 1/S of real time, which gives the planner S times the "
+                    "compute per simulated second (a machine S times faster); several: each run "
+                    "tries them from the smallest until one succeeds, and the table reports the "
+                    "smallest S that did, e.g. --slowdown 1 1.5 2 3 4 (default 1)")
     lv.add_argument("--output", default="BENCHMARKS.md",
                     help="markdown file whose live section is replaced (default BENCHMARKS.md; "
                     "'' to skip)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import sys
 
 from recede.server.tools.cli.options import (
@@ -54,6 +55,10 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="with --server: let the server plan continuously instead of per step")
     p.add_argument("--realtime", action="store_true",
                    help="with --server: pace the plant to wall-clock time")
+    p.add_argument("--slowdown", type=float, default=1.0, metavar="S",
+                   help="with --server --realtime: run the plant at 1/S of real time, which gives "
+                   "the planner S times the compute per simulated second (a machine S times "
+                   "faster; default 1)")
     p.add_argument("--action-per-step", action="store_true",
                    help="with --server: ask the server for every physics step's action "
                    "(GetAction, or over Zenoh the action stream), as MJPC's clients do, instead "
@@ -82,7 +87,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     remote_only = [flag for flag, given in (
         ("--zenoh", args.zenoh is not None), ("--zenoh-config", bool(args.zenoh_config)),
         ("--background", args.background), ("--realtime", args.realtime),
-        ("--action-per-step", args.action_per_step), ("--token-file", bool(args.token_file)),
+        ("--action-per-step", args.action_per_step), ("--slowdown", args.slowdown != 1.0),
+        ("--token-file", bool(args.token_file)),
         ("--tls-ca", bool(args.tls_ca)), ("--tls", args.tls),
         ("--tls-client-cert", bool(args.tls_client_cert))) if given]
     if remote_only:
@@ -130,6 +136,14 @@ def _demo_remote(args: argparse.Namespace) -> int:
         print(f"recede: --zenoh {args.zenoh}: not a Zenoh endpoint; expected PROTOCOL/ADDRESS, "
               "e.g. tcp/127.0.0.1:7447", file=sys.stderr)
         return EXIT_USAGE
+    if not (math.isfinite(args.slowdown) and args.slowdown > 0):
+        print(f"recede: --slowdown {args.slowdown:g}: expected a number > 0 (1 is real time)",
+              file=sys.stderr)
+        return EXIT_USAGE
+    if args.slowdown != 1.0 and not args.realtime:
+        print("recede: --slowdown needs --realtime (without it the plant is not paced)",
+              file=sys.stderr)
+        return EXIT_USAGE
     task = load_task(args.task)
     try:
         client = RemoteAgent(task.name, server_address=args.server, planner=args.planner,
@@ -144,7 +158,8 @@ def _demo_remote(args: argparse.Namespace) -> int:
             plant = stack.enter_context(remote_plant(
                 client, task, zenoh=zenoh, connect=args.zenoh or None,
                 config_file=args.zenoh_config, background=args.background,
-                realtime=args.realtime, policy=not args.action_per_step))
+                realtime=args.realtime, policy=not args.action_per_step,
+                slowdown=args.slowdown))
         except TransportError as e:
             print(f"recede: {zenoh_words(e)}", file=sys.stderr)
             return EXIT_USAGE
@@ -154,7 +169,8 @@ def _demo_remote(args: argparse.Namespace) -> int:
         if zenoh:
             mode = ("background planning, states and actions over Zenoh "
                     f"({plant.streams.server})")
-        print(f"recede demo: {task.name} on {args.server} ({plant.planner.name}, {mode}) "
+        pace = f", at 1/{args.slowdown:g} of real time" if args.slowdown != 1.0 else ""
+        print(f"recede demo: {task.name} on {args.server} ({plant.planner.name}, {mode}{pace}) "
               f"for {duration:g} s", file=sys.stderr)
         seeded_start(plant, args.seed)
         video = stack.enter_context(_video(args, plant, duration))  # closed before the plant

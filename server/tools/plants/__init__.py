@@ -79,7 +79,7 @@ class TransportError(RuntimeError):
 def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
                  connect: str | None = None, config_file: str | None = None,
                  background: bool = False, realtime: bool = False,
-                 policy: bool = True) -> Iterator:
+                 policy: bool = True, slowdown: float = 1.0) -> Iterator:
     """A local plant of ``task`` under ``client``'s agent, closed (with its session) on exit.
 
     Args:
@@ -91,6 +91,8 @@ def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
         config_file: a Zenoh JSON5 config instead of ``connect`` (implies ``zenoh``).
         background: over gRPC, the server plans continuously.
         realtime: pace the plant to the wall clock.
+        slowdown: with ``realtime``, run the plant at ``1 / slowdown`` of real time (S times
+            the planning time per simulated second: a machine S times faster).
         policy: evaluate the server's policy at the plant (False: ask for every physics step's
             action, as MJPC's clients do).
 
@@ -112,7 +114,8 @@ def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
         except (RuntimeError, ValueError, zenoh_lib.ZError) as e:
             raise TransportError(f"{where}: {e}") from e
         try:
-            plant = ZenohPlant(client, task, streams, realtime=realtime, policy=policy)
+            plant = ZenohPlant(client, task, streams, realtime=realtime, policy=policy,
+                               slowdown=slowdown)
         except TimeoutError as e:  # nobody answers there: a wrong endpoint, most likely
             streams.close()
             raise TransportError(f"{where}: {e}") from e
@@ -121,7 +124,7 @@ def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
             raise
     else:
         plant = RemotePlant(client, task, background=background, realtime=realtime,
-                            policy=policy)
+                            policy=policy, slowdown=slowdown)
     try:
         yield plant
     finally:

@@ -33,6 +33,7 @@ older than the plant's latest reset, never rolls the plant back.
 from __future__ import annotations
 
 import collections
+import math
 import time as _time
 from types import SimpleNamespace
 from typing import TYPE_CHECKING
@@ -133,6 +134,9 @@ class RemotePlant:
         background: the server plans continuously; ``planner_step`` then only sends the state
             (and fetches the policy).
         realtime: pace the loop to wall-clock time (sleep when ahead).
+        slowdown: with ``realtime``, run the plant at ``1 / slowdown`` of real time: the server
+            gets ``slowdown`` times the wall time to plan each simulated second, as on a
+            machine ``slowdown`` times faster (the speed a task needs; 1 is real time).
         policy: evaluate the server's policy locally (fetched once per control step); False:
             one ``GetAction`` per physics step.
 
@@ -145,9 +149,11 @@ class RemotePlant:
     transport = "grpc"
 
     def __init__(self, client: RemoteAgent, task: Task, background: bool = False,
-                 realtime: bool = False, policy: bool = True):
+                 realtime: bool = False, policy: bool = True, slowdown: float = 1.0):
+        if not (math.isfinite(slowdown) and slowdown > 0):
+            raise ValueError(f"slowdown must be a finite number > 0, got {slowdown}")
         self.client, self.task, self.model = client, task, task.model
-        self.background, self.realtime = background, realtime
+        self.background, self.realtime, self.slowdown = background, realtime, float(slowdown)
         self.uses_policy = policy
         self._policy = None  # the server's policy, fetched after each control step's state
         self._applied_age: float | None = None  # its age when last evaluated (s)
@@ -264,9 +270,10 @@ class RemotePlant:
         return self.state
 
     def _pace(self) -> None:
-        """With ``realtime``, sleeps while the plant is ahead of the wall clock."""
+        """With ``realtime``, sleeps while the plant is ahead of its (slowed) wall clock."""
         if self.realtime:
-            ahead = (self.data.time - self._sim_start) - (_time.perf_counter() - self._wall_start)
+            ahead = ((self.data.time - self._sim_start) * self.slowdown
+                     - (_time.perf_counter() - self._wall_start))
             if ahead > 0:
                 _time.sleep(ahead)
 

@@ -55,6 +55,8 @@ class ZenohPlant(RemotePlant):
         policy: in real time, evaluate the streamed policy locally (see ``realtime``). Without
             ``realtime`` the plant runs in lockstep (each physics step's state answered by its
             action) either way.
+        slowdown: with ``realtime``, run at ``1 / slowdown`` of real time (see
+            :class:`~recede.server.tools.plants.grpc_plant.RemotePlant`).
 
     Attributes:
         round_trips: seconds from publishing a state to its action's arrival, per waited step.
@@ -64,7 +66,8 @@ class ZenohPlant(RemotePlant):
     transport = "zenoh"
 
     def __init__(self, client: RemoteAgent, task: Task, streams: Streams,
-                 realtime: bool = False, timeout: float = ACTION_TIMEOUT, policy: bool = True):
+                 realtime: bool = False, timeout: float = ACTION_TIMEOUT, policy: bool = True,
+                 slowdown: float = 1.0):
         self.streams = streams
         self.timeout = timeout
         self._agent_id = agent_of(client.stream_key)[1]
@@ -77,7 +80,8 @@ class ZenohPlant(RemotePlant):
         self.round_trips: list[float] = []
         self.awaited = 0
         streams.wait_for_input(self._agent_id, timeout)
-        super().__init__(client, task, background=True, realtime=realtime, policy=streamed)
+        super().__init__(client, task, background=True, realtime=realtime, policy=streamed,
+                         slowdown=slowdown)
         if streamed:  # the stream publishes after an iteration: start from the current one
             self._fetch_policy()
 
