@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 import threading
+from types import SimpleNamespace
 
 import mujoco
 import numpy as np
@@ -220,6 +221,24 @@ def test_planning_model_uses_agent_timestep_and_integrator():
     assert agent.planning_model.opt.timestep == 0.02
     assert agent.planning_model.opt.integrator == 2
     assert agent.model.opt.timestep == 0.01  # the plant keeps its own
+
+
+def test_an_iteration_reports_how_old_its_start_state_was(monkeypatch):
+    import recede.server.engine.agent as agent_module
+
+    clock = [100.0]
+    monkeypatch.setattr(agent_module, "time", SimpleNamespace(monotonic=lambda: clock[0]))
+    agent = Agent(make_task(point_xml()), nthread=0)
+    agent.set_state(qpos=[0.1, 0.0])
+    clock[0] += 0.25
+    assert agent.planner_step().state_age == pytest.approx(0.25)
+    clock[0] += 0.1  # no new state: the same start, older
+    assert agent.planner_step().state_age == pytest.approx(0.35)
+    agent.step()  # the agent's own plant gives a new state too
+    assert agent.planner_step().state_age == 0.0
+    clock[0] += 0.05
+    agent.update(state={"qvel": [0.0, 0.0]})
+    assert agent.planner_step().state_age == 0.0 and agent.stats.state_age == 0.0
 
 
 def test_planning_model_solver_settings_coarsen_the_copy_only():

@@ -63,6 +63,11 @@ def test_a_live_run_over_both_transports_records_sane_values(first_run):
         assert 0 <= age["p50_ms"] <= age["p99_ms"] < 1e3 * r["wall_time"], age
         # The plants evaluate the server's policy and say how old it is (its publish time).
         assert age["method"] == "reported by the plant" and age["p99_iterations"] is None, age
+        # Every iteration's start state is at most a control step and an iteration old, here
+        # where the plant sends one per control step (a loaded machine: bounded by the run).
+        state = r["state_age"]
+        assert state["samples"] > 0 and 0 <= state["p50_ms"] <= state["p99_ms"], state
+        assert state["p99_ms"] < 1e3 * r["wall_time"], state
         if transport == "grpc":
             # Requests it waits on, once per control step (one physics step here): SetState and
             # GetPolicy; no action crosses the network.

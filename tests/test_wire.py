@@ -110,7 +110,7 @@ def test_parameters_both_ways():
 def _stats(best=1.5, nominal=2.0):
     return IterationStats(iteration=4, best_return=best, nominal_return=nominal,
                           improvement=0.5, winner=2, failed=3, rollouts=10, rollout_seconds=0.01,
-                          total_seconds=0.02, phases={"rollout": 0.01})
+                          total_seconds=0.02, phases={"rollout": 0.01}, state_age=0.004)
 
 
 def test_stats_message():
@@ -122,6 +122,8 @@ def test_stats_message():
         4, 1.5, 2.0, 0.5, 3)
     assert m.iteration_seconds == 0.02 and dict(m.phases) == {"rollout": 0.01}
     assert m.iterations_per_second == 7.0
+    assert m.state_age_seconds == 0.004
+    assert messages.stats_from_message(m).state_age_seconds == 0.004
     # Non-finite returns (every rollout failed) travel as +inf, never NaN.
     bad = messages.stats_message(_stats(best=math.nan, nominal=-math.inf))
     assert bad.best_return == math.inf and bad.nominal_return == math.inf

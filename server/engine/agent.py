@@ -27,9 +27,11 @@ and planner, :mod:`~recede.server.engine.background` runs background planning,
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
 import threading
+import time
 from collections.abc import Mapping, Sequence
 
 import mujoco
@@ -141,6 +143,7 @@ class Agent:
         self._closed = False
         self._listeners = Listeners()
         self._sequence = 0  # state changes so far
+        self._state_arrived = time.monotonic()  # when the latest state came (for its age)
         self.planner: Planner | None = None
         self._build_planner(planner, settings, planner_seed)
         self._config = self._defaults
@@ -209,6 +212,7 @@ class Agent:
     def _state_changed(self, state: State) -> State:
         """Records a new state snapshot and tells the listeners (holding the state lock)."""
         self._state = state
+        self._state_arrived = time.monotonic()
         self._sequence += 1
         self._versioned = (state, self._sequence)
         if self._listeners:
@@ -451,7 +455,10 @@ class Agent:
         with self._plan_lock:
             for done in range(count):
                 self._check_open(done, cancel if done else None)
-                stats = self.planner.optimize(self._state, self._config)
+                # The start state's age: how stale the plan's start is when planning begins.
+                age = time.monotonic() - self._state_arrived
+                stats = dataclasses.replace(self.planner.optimize(self._state, self._config),
+                                            state_age=age)
                 self._stats = stats
                 if self._listeners:
                     self._listeners.notify(self, "on_iteration", stats)

@@ -283,6 +283,38 @@ class StreamedPlanAge(PlanAge):
             sub.close()
 
 
+class StateAge:
+    """How old each iteration's start state was when it began, from the ``stats`` stream.
+
+    The server stamps every iteration with the wall time from its start state's arrival to
+    its start (``PlannerStats.state_age_seconds``); samples count while :attr:`active`.
+
+    Args:
+        streams: a session on the agent's server.
+        agent_id: the agent (its stream keys).
+    """
+
+    def __init__(self, streams: Streams, agent_id: str):
+        self.active = False
+        self.seconds: list[float] = []
+        self._sub = streams.subscribe(agent_id, "stats", latest=False, callback=self._on_stats)
+
+    def _on_stats(self, received) -> None:
+        if self.active and received.message.iterations > 0:
+            self.seconds.append(received.message.state_age_seconds)
+
+    def summary(self) -> dict:
+        """p50/p99 of the age in ms, with the sample count."""
+        ages = np.asarray(self.seconds) * 1e3
+        return {"p50_ms": float(np.percentile(ages, 50)) if len(ages) else None,
+                "p99_ms": float(np.percentile(ages, 99)) if len(ages) else None,
+                "samples": len(ages)}
+
+    def close(self) -> None:
+        """Stops observing."""
+        self._sub.close()
+
+
 def plan_age_probe(plant, streams: Streams, agent_id: str, transport: str) -> PlanAge:
     """The best plan-age measure for ``plant``: its own if it reports one, else the streams'."""
     if callable(getattr(plant, "plan_age", None)):
@@ -328,6 +360,7 @@ def _error_row(task: str, transport: str, error: BaseException, slowdown: float 
             "wall_time": 0.0, "realtime_factor": None, "control_timestep": None,
             "physics_steps": 0, "iterations": None, "iterations_per_second": None,
             "iterations_per_control_step": None, "plan_age": PlanAge().summary(),
+            "state_age": {"p50_ms": None, "p99_ms": None, "samples": 0},
             "rpcs": 0, "round_trips": 0, "states_sent": 0, "round_trips_per_physics_step": None,
             "states_sent_per_physics_step": None,
             "server_cpu": None, "load_average": _load()}
@@ -372,6 +405,8 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
                                                  slowdown=slowdown))
         probe = stack.enter_context(contextlib.closing(
             plan_age_probe(plant, observer or plant.streams, agent_id, transport)))
+        ages = stack.enter_context(contextlib.closing(
+            StateAge(observer or plant.streams, agent_id)))
         calls = _Calls()
         stack.callback(calls.restore)
         calls.wrap(client, "_call", "rpcs")
@@ -380,12 +415,12 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
         awaited = getattr(plant, "awaited", 0)  # Zenoh answers a plant waited for
         before = client.planner_stats().iterations
         cpu0, wall0 = process_cpu_seconds(server_pid), time.perf_counter()
-        calls.active = True
+        calls.active = ages.active = True
         driven = _Instrumented(plant, calls, probe)
         pace = f" 1/{slowdown:g}" if slowdown != 1.0 else ""
         bar = ProgressBar(label=f"{task.name:<15} {transport:<5}{pace} ") if progress else None
         result = run_closed_loop(driven, span, 1, progress=bar)
-        calls.active = False
+        calls.active = ages.active = False
         cpu1, wall1 = process_cpu_seconds(server_pid), time.perf_counter()
         after = client.planner_stats().iterations
     wall = wall1 - wall0
@@ -404,6 +439,7 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
         "iterations_per_second": iterations / wall if wall > 0 else None,
         "iterations_per_control_step": iterations / control_steps,
         "plan_age": probe.summary(),
+        "state_age": ages.summary(),
         "rpcs": calls.counts["rpcs"], "round_trips": trips, "states_sent": calls.counts["states"],
         "round_trips_per_physics_step": trips / physics,
         "states_sent_per_physics_step": calls.counts["states"] / physics,
@@ -487,7 +523,8 @@ def bench_live(names: Sequence[str], transports: Sequence[str] = TRANSPORTS,
 
 COLUMNS = ("task", "transport", "planner", "slowdown needed", "sim (s)", "real-time factor",
            "iterations/s",
-           "iterations/control step", "plan age p50 / p99 (ms)", "plan age p99 (iterations)",
+           "iterations/control step", "state age p50 / p99 (ms)", "plan age p50 / p99 (ms)",
+           "plan age p99 (iterations)",
            "round trips/physics step", "states sent/physics step", "server CPU (cores)",
            "success", "date")
 
@@ -506,10 +543,12 @@ def _needs(r: dict) -> str:
 def _cells(r: dict) -> list[str]:
     """A run's cells, :data:`COLUMNS` but the date."""
     age = r["plan_age"]
+    state = r.get("state_age") or {"p50_ms": None, "p99_ms": None}  # rows from before it
     verdict = "-" if r["success"] is None else ("yes" if r["success"] else "**no**")
     return [r["task"], r["transport"], r["planner"], _needs(r), f"{r['sim_time']:.2f}",
             _fmt(r["realtime_factor"], ".2f"), _fmt(r["iterations_per_second"], ".0f"),
             _fmt(r["iterations_per_control_step"], ".2f"),
+            f"{_fmt(state['p50_ms'], '.1f')} / {_fmt(state['p99_ms'], '.1f')}",
             f"{_fmt(age['p50_ms'], '.1f')} / {_fmt(age['p99_ms'], '.1f')}",
             _fmt(age["p99_iterations"], ".0f"), _fmt(r["round_trips_per_physics_step"], ".2f"),
             _fmt(r["states_sent_per_physics_step"], ".2f"), _fmt(r["server_cpu"], ".2f"), verdict]
@@ -539,8 +578,10 @@ def markdown(rows: Sequence[dict], host: dict, date: str, seed: int = 0,
         "wall clock: over `grpc` with background planning (`RemotePlant(background=True, "
         "realtime=True)`, as `recede demo --background --realtime`) and over `zenoh` "
         "(`ZenohPlant(realtime=True)`, as `recede demo --zenoh --realtime`). Iterations are the "
-        "server's during the run; plan age is the age of the plan whose action is applied: the "
-        "plants evaluate the server's streamed policy and report the time since it was "
+        "server's during the run; state age is how old each iteration's start state was when it "
+        "began (from its arrival at the server; `PlannerStats.state_age_seconds`); plan age "
+        "is the age of the plan whose action is applied: the plants evaluate the server's "
+        "streamed policy and report the time since it was "
         "published (a plant asking for each action is matched to the streams instead; its age "
         "in iterations is measured over zenoh only, else `-`); "
         "round trips are gRPC calls (and Zenoh answers the plant waited for, none in real time) "

@@ -87,13 +87,15 @@ class PlannerStats:
     iteration_seconds: float
     phases: dict
     iterations_per_second: float
+    state_age_seconds: float = 0.0
 
 
 def stats_from_message(message: pb.PlannerStats) -> PlannerStats:
     """The PlannerStats of a PlannerStats message."""
     return PlannerStats(message.iterations, message.best_return, message.nominal_return,
                         message.improvement, message.failed, message.iteration_seconds,
-                        dict(message.phases), message.iterations_per_second)
+                        dict(message.phases), message.iterations_per_second,
+                        message.state_age_seconds)
 
 
 def state_fields(message: pb.State) -> dict:
@@ -142,6 +144,7 @@ def stats_message(stats: object | None, rate: float = 0.0,
         phases=dict(stats.phases),
         iterations_per_second=rate,
         planning_error=planning_error,
+        state_age_seconds=stats.state_age,
     )
 
 

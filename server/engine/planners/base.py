@@ -155,6 +155,8 @@ class IterationStats:
         rollout_seconds: wall time in physics.
         total_seconds: wall time of the whole iteration.
         phases: wall time of each phase of the iteration (s), by name.
+        state_age: wall time from the start state's arrival (a set, an update or a step of the
+            agent's plant) to the iteration's start (s); 0 for a planner called directly.
     """
 
     iteration: int
@@ -167,6 +169,7 @@ class IterationStats:
     rollout_seconds: float
     total_seconds: float
     phases: Mapping[str, float] = field(default_factory=dict)
+    state_age: float = 0.0
 
 
 def line_search_steps(n: int, smallest: float) -> np.ndarray:
