@@ -27,6 +27,7 @@ import grpc
 import numpy as np
 
 from recede.client.channel import TOKEN_ENV, Pem, open_channel
+from recede.client.control import ControlStream
 from recede.protocol.messages import (
     PlannerStats,
     array,
@@ -401,6 +402,16 @@ class RemoteAgent(contextlib.AbstractContextManager):
         if time is not None:
             request.time = float(time)
         return np.asarray(self._call("GetAction", request).action)
+
+    def control(self) -> ControlStream:
+        """Opens a Control call: the plant's states out, the newest policy in.
+
+        Neither waits (see :class:`~recede.client.control.ControlStream`). The server sets
+        each state as :meth:`set_state` does; plan in the background (:meth:`start_planning`)
+        for it to publish new policies. Close it (or use it as a context manager) when the
+        plant stops.
+        """
+        return ControlStream(self._stub, self.agent_id, AgentError)
 
     def get_policy(self, use_previous_policy: bool = False) -> PublishedPolicy:
         """The agent's current policy, to evaluate here without a round trip per action.

@@ -68,15 +68,9 @@ def test_a_live_run_over_both_transports_records_sane_values(first_run):
         state = r["state_age"]
         assert state["samples"] > 0 and 0 <= state["p50_ms"] <= state["p99_ms"], state
         assert state["p99_ms"] < 1e3 * r["wall_time"], state
-        if transport == "grpc":
-            # Requests it waits on, once per control step (one physics step here): SetState and
-            # GetPolicy; no action crosses the network.
-            assert r["rpcs"] == 2 * steps and r["round_trips"] == r["rpcs"], r
-            assert r["round_trips_per_physics_step"] == pytest.approx(2.0), r
-            assert r["states_sent"] == steps, r
-        else:
-            # Only the state, published once per control step; in real time nothing waits.
-            assert r["rpcs"] == 0 and r["round_trips"] == 0 and r["states_sent"] == steps, r
+        # Only the state goes out, after every physics step, on the Control stream (grpc) or
+        # published (zenoh); in real time nothing waits on an answer.
+        assert r["rpcs"] == 0 and r["round_trips"] == 0 and r["states_sent"] == steps, r
         assert r["states_sent_per_physics_step"] == pytest.approx(1.0)
         # One slowdown, real time: the row is that run; it needs 1 if it succeeded.
         assert r["slowdown"] == 1.0 and r["slowdowns_tried"] == [1.0], r

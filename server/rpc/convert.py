@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from recede.protocol.messages import field_bytes, policy_bytes, tensor
+from recede.protocol.messages import field_bytes, policy_bytes, state_message, tensor
 from recede.server.engine.errors import InvalidArgumentError
 from recede.server.engine.planners import Trajectory
 from recede.server.engine.spec import SelectionParameter
@@ -55,6 +55,13 @@ def policy_response(stamped) -> bytes:
     """
     body = policy_bytes(stamped.policy, stamped.iteration, stamped.published)
     return field_bytes(pb.GetPolicyResponse, "policy", body)
+
+
+def control_response(stamped, state) -> bytes:
+    """A ControlResponse (the stamped policy and the agent's ``state``), serialised once."""
+    body = policy_bytes(stamped.policy, stamped.iteration, stamped.published)
+    return (field_bytes(pb.ControlResponse, "policy", body)
+            + pb.ControlResponse(state=state_message(state)).SerializeToString())
 
 
 def setting_info(d) -> pb.SettingInfo:

@@ -36,7 +36,7 @@ from recede.server.engine.planners import PLANNERS, documented_settings, planner
 from recede.server.engine.registry import task_definition, task_definitions
 from recede.server.engine.settings import SettingsError
 from recede.server.engine.spec import TaskSpecError
-from recede.server.rpc import client_models, convert
+from recede.server.rpc import client_models, control, convert
 from recede.v1 import agent_pb2 as pb
 from recede.v1 import agent_pb2_grpc
 
@@ -71,6 +71,27 @@ def _call(method: Callable, self, request, context):
     """
     try:
         return method(self, request, context)
+    except Exception as e:  # noqa: BLE001 - every error becomes a status
+        _abort(context, e, method.__name__)
+
+
+def _stream_rpc(method: Callable) -> Callable:
+    """:func:`_rpc` for a handler that streams its responses (a generator)."""
+
+    @functools.wraps(method)
+    def wrapper(self, request_iterator, context):
+        try:
+            yield from method(self, request_iterator, context)
+        except Exception as e:  # noqa: BLE001 - every error becomes a status
+            _abort(context, e, method.__name__)
+
+    return wrapper
+
+
+def _abort(context, error: Exception, name: str) -> None:
+    """Ends the call with the status code of ``error`` (raises, as ``context.abort`` does)."""
+    try:
+        raise error
     except NotFoundError as e:
         context.abort(grpc.StatusCode.NOT_FOUND, _details(e))
     except CancelledError as e:
@@ -88,7 +109,7 @@ def _call(method: Callable, self, request, context):
     except NotImplementedError as e:
         context.abort(grpc.StatusCode.UNIMPLEMENTED, _details(e))
     except Exception as e:  # a bug: report it, keep serving
-        log.exception("%s failed", method.__name__)
+        log.exception("%s failed", name)
         context.abort(grpc.StatusCode.INTERNAL, _details(f"{type(e).__name__}: {e}"))
 
 
@@ -128,20 +149,23 @@ class SerializedResponses(grpc.ServerInterceptor):
     :class:`~recede.server.rpc.service.AgentService` installs this interceptor.
     """
 
-    #: The methods whose handlers return serialised responses.
-    METHODS = frozenset({"/recede.v1.Agent/GetPolicy"})
+    #: The methods whose handlers return (or stream) serialised responses.
+    METHODS = frozenset({"/recede.v1.Agent/GetPolicy", "/recede.v1.Agent/Control"})
 
     def intercept_service(self, continuation, handler_call_details):
         """The method's handler, its response serializer passing bytes through."""
         handler = continuation(handler_call_details)
-        if (handler is None or handler.unary_unary is None
-                or handler_call_details.method not in self.METHODS):
+        if handler is None or handler_call_details.method not in self.METHODS:
             return handler
         serializer = handler.response_serializer
 
         def serialize(response):
             return response if isinstance(response, bytes) else serializer(response)
 
+        if handler.stream_stream is not None:
+            return grpc.stream_stream_rpc_method_handler(
+                handler.stream_stream, request_deserializer=handler.request_deserializer,
+                response_serializer=serialize)
         return grpc.unary_unary_rpc_method_handler(
             handler.unary_unary, request_deserializer=handler.request_deserializer,
             response_serializer=serialize)
@@ -162,14 +186,19 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         max_model_bytes: memory one client model (CreateAgent's ``model``) may make the server
             hold, estimated before it compiles (RESOURCE_EXHAUSTED beyond; see
             :mod:`~recede.server.rpc.client_models`).
+        max_control_calls: Control calls open at once (RESOURCE_EXHAUSTED beyond): each holds
+            an RPC worker thread for its whole length, so a server keeps some for the others.
     """
 
     def __init__(self, max_agents: int = 16, nthread: int | None = None,
                  reserve_cpus: int = BACKGROUND_RESERVED_CPUS,
                  on_change: Callable[[str, Agent | None], str] | None = None,
                  server_info: pb.GetServerInfoResponse | None = None,
-                 max_model_bytes: int = client_models.DEFAULT_MAX_MODEL_MIB * client_models.MIB):
+                 max_model_bytes: int = client_models.DEFAULT_MAX_MODEL_MIB * client_models.MIB,
+                 max_control_calls: int = 4):
         self.max_agents = max_agents
+        self.max_control_calls = max_control_calls
+        self._controls = 0  # Control calls open now
         self._model_budget = client_models.ModelBudget.for_server(max_model_bytes, nthread)
         self._nthread = nthread
         self._reserve_cpus = reserve_cpus
@@ -358,6 +387,27 @@ class AgentService(agent_pb2_grpc.AgentServicer):
         # Serialised once, from the arrays; sent as it is (SerializedResponses).
         stamped = self.agent(request.agent_id).stamped_policy(request.use_previous_policy)
         return convert.policy_response(stamped)
+
+    @_stream_rpc
+    def Control(self, request_iterator, context):
+        first = next(request_iterator, None)
+        if first is None:  # the client closed its side at once
+            return
+        agent = self.agent(first.agent_id)
+        with self._lock:
+            if self._controls >= self.max_control_calls:
+                raise ResourceExhaustedError(
+                    f"Control: {self._controls} calls are open, the most this server allows "
+                    f"({self.max_control_calls}: half its RPC workers); close one, or use "
+                    "SetState and GetPolicy")
+            self._controls += 1
+        try:
+            # Serialised once each, sent as they are (SerializedResponses).
+            yield from control.control_responses(agent, first.agent_id, first, request_iterator,
+                                                 context, lambda: self.agent(first.agent_id))
+        finally:
+            with self._lock:
+                self._controls -= 1
 
     @_rpc
     def PlannerStep(self, request, context):

@@ -4,14 +4,14 @@ For each task a ``recede serve`` subprocess starts on this machine (loopback gRP
 on a free loopback port), and a local plant of the task runs from its ``home`` keyframe, paced
 to the wall clock, twice, each time with its own agent on that server:
 
-* ``grpc``: :class:`recede.server.tools.plants.grpc_plant.RemotePlant` with background planning
-  (``background=True, realtime=True``): SetState and GetPolicy once per control step, the
-  policy evaluated at the plant every physics step; what ``recede demo TASK --server ADDRESS
-  --background --realtime`` runs.
+* ``grpc``: :class:`recede.server.tools.plants.control_plant.ControlPlant` (``realtime=True``):
+  one Control call, the state sent on it after every physics step, the newest policy it
+  brings back evaluated at the plant every physics step, no round trips; what ``recede demo
+  TASK --server ADDRESS --stream --realtime`` runs.
 * ``zenoh``: :class:`~recede.server.tools.plants.zenoh_plant.ZenohPlant` (``realtime=True``):
-  the state published
-  on ``in/state`` once per control step, the newest policy from the ``policy`` stream evaluated
-  every physics step; what ``recede demo TASK --server ADDRESS --zenoh --realtime`` runs.
+  the state published on ``in/state`` after every physics step, the newest policy from the
+  ``policy`` stream evaluated every physics step; what ``recede demo TASK --server ADDRESS
+  --zenoh --realtime`` runs.
 
 Both are driven by :func:`recede.server.tools.demo.run_closed_loop`, so success is the task's
 own criterion, judged as in ``recede demo``. Per run it records:
@@ -402,7 +402,7 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
         observer = (stack.enter_context(client.open_streams()) if transport == "grpc" else None)
         plant = stack.enter_context(remote_plant(client, task, zenoh=transport == "zenoh",
                                                  background=True, realtime=True,
-                                                 slowdown=slowdown))
+                                                 slowdown=slowdown, stream=transport == "grpc"))
         probe = stack.enter_context(contextlib.closing(
             plan_age_probe(plant, observer or plant.streams, agent_id, transport)))
         ages = stack.enter_context(contextlib.closing(
@@ -412,6 +412,8 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
         calls.wrap(client, "_call", "rpcs")
         if transport == "zenoh":
             calls.wrap(plant.streams, "publish_state", "states")
+        else:  # the Control stream's states (its sends wait for nothing)
+            calls.wrap(plant._control, "send", "states")
         awaited = getattr(plant, "awaited", 0)  # Zenoh answers a plant waited for
         before = client.planner_stats().iterations
         cpu0, wall0 = process_cpu_seconds(server_pid), time.perf_counter()
@@ -575,9 +577,11 @@ def markdown(rows: Sequence[dict], host: dict, date: str, seed: int = 0,
         f"{host['mujoco']}; run on {date}; server and plant share the machine.{load} Each task "
         f"runs from its `home` keyframe with its default planner and settings (seed {seed}) for "
         "its demo duration against its own `recede serve` subprocess, the plant paced to the "
-        "wall clock: over `grpc` with background planning (`RemotePlant(background=True, "
-        "realtime=True)`, as `recede demo --background --realtime`) and over `zenoh` "
-        "(`ZenohPlant(realtime=True)`, as `recede demo --zenoh --realtime`). Iterations are the "
+        "wall clock, the server planning in the background: over `grpc` on one Control stream "
+        "(`ControlPlant(realtime=True)`, as `recede demo --stream --realtime`) and over `zenoh` "
+        "(`ZenohPlant(realtime=True)`, as `recede demo --zenoh --realtime`), the plant's state "
+        "sent after every physics step and the newest policy evaluated at the plant. "
+        "Iterations are the "
         "server's during the run; state age is how old each iteration's start state was when it "
         "began (from its arrival at the server; `PlannerStats.state_age_seconds`); plan age "
         "is the age of the plan whose action is applied: the plants evaluate the server's "

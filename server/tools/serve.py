@@ -198,7 +198,8 @@ def _start(host, port, workers, max_agents, nthread, streams, reserve_cpus, tls=
             zenoh_mode=settings.mode)
     model_budget = {} if max_model_bytes is None else {"max_model_bytes": max_model_bytes}
     service = AgentService(max_agents=max_agents, nthread=nthread, reserve_cpus=reserve_cpus,
-                           on_change=on_change, server_info=info, **model_budget)
+                           on_change=on_change, server_info=info,
+                           max_control_calls=max(1, workers // 2), **model_budget)
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="recede-rpc"),
         options=[("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),

@@ -31,8 +31,9 @@ def add(sub: argparse._SubParsersAction) -> None:
         help="every task in wall-clock real time through the service, over gRPC and Zenoh",
         description="For each task, start a 'recede serve' subprocess on this machine and run a "
         "local plant from its home keyframe paced to the wall clock, with the server planning "
-        "in the background: once over gRPC (as 'recede demo --background --realtime') and once "
-        "over Zenoh (as 'recede demo --zenoh --realtime'). Per run: success (the task's "
+        "in the background: once over gRPC on one Control stream (as 'recede demo --stream "
+        "--realtime') and once over Zenoh (as 'recede demo --zenoh --realtime'), the plant's "
+        "state sent every physics step. Per run: success (the task's "
         "criterion), real-time factor, planner iterations per second and per control step, the "
         "age of the applied plan (p50/p99), round trips and states sent per physics step, "
         "server CPU. Writes a section of BENCHMARKS.md and a JSON "

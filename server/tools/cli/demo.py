@@ -63,6 +63,10 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="with --server: ask the server for every physics step's action "
                    "(GetAction, or over Zenoh the action stream), as MJPC's clients do, instead "
                    "of evaluating its policy at the plant")
+    p.add_argument("--stream", action="store_true",
+                   help="with --server: one gRPC Control stream instead of calls per control "
+                   "step: the plant's state every physics step, the server's newest policy back, "
+                   "no round trips (the server plans in the background)")
     p.add_argument("--zenoh", nargs="?", const="", default=None, metavar="ENDPOINT",
                    help="with --server: exchange states and actions over Zenoh instead of gRPC "
                    "(the server plans in the background); ENDPOINT defaults to the server's own")
@@ -88,6 +92,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         ("--zenoh", args.zenoh is not None), ("--zenoh-config", bool(args.zenoh_config)),
         ("--background", args.background), ("--realtime", args.realtime),
         ("--action-per-step", args.action_per_step), ("--slowdown", args.slowdown != 1.0),
+        ("--stream", args.stream),
         ("--token-file", bool(args.token_file)),
         ("--tls-ca", bool(args.tls_ca)), ("--tls", args.tls),
         ("--tls-client-cert", bool(args.tls_client_cert))) if given]
@@ -140,6 +145,10 @@ def _demo_remote(args: argparse.Namespace) -> int:
         print(f"recede: --slowdown {args.slowdown:g}: expected a number > 0 (1 is real time)",
               file=sys.stderr)
         return EXIT_USAGE
+    if args.stream and (args.zenoh is not None or args.zenoh_config or args.action_per_step):
+        print("recede: --stream is gRPC's own loop: not with --zenoh, --zenoh-config or "
+              "--action-per-step", file=sys.stderr)
+        return EXIT_USAGE
     if args.slowdown != 1.0 and not args.realtime:
         print("recede: --slowdown needs --realtime (without it the plant is not paced)",
               file=sys.stderr)
@@ -159,13 +168,15 @@ def _demo_remote(args: argparse.Namespace) -> int:
                 client, task, zenoh=zenoh, connect=args.zenoh or None,
                 config_file=args.zenoh_config, background=args.background,
                 realtime=args.realtime, policy=not args.action_per_step,
-                slowdown=args.slowdown))
+                slowdown=args.slowdown, stream=args.stream))
         except TransportError as e:
             print(f"recede: {zenoh_words(e)}", file=sys.stderr)
             return EXIT_USAGE
         duration = args.duration if args.duration is not None else task.demo_duration
         mode = "background planning" if args.background else (
             f"{args.iterations} planner iteration(s) per control step")
+        if args.stream:
+            mode = "background planning, states and policies on one Control stream"
         if zenoh:
             mode = ("background planning, states and actions over Zenoh "
                     f"({plant.streams.server})")

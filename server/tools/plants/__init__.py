@@ -2,7 +2,8 @@
 
 :func:`recede.server.tools.demo.run_closed_loop` drives a :class:`Plant`: the engine's own
 :class:`~recede.server.engine.agent.Agent` (planner and physics in this process), or a local
-simulation under a server's agent, over gRPC (:class:`~.grpc_plant.RemotePlant`) or Zenoh
+simulation under a server's agent, over gRPC (:class:`~.grpc_plant.RemotePlant`, a call per
+control step, or :class:`~.control_plant.ControlPlant`, one Control stream) or Zenoh
 (:class:`~.zenoh_plant.ZenohPlant`), which :func:`remote_plant` builds for ``recede demo
 --server`` and ``recede bench live`` alike.
 """
@@ -79,7 +80,7 @@ class TransportError(RuntimeError):
 def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
                  connect: str | None = None, config_file: str | None = None,
                  background: bool = False, realtime: bool = False,
-                 policy: bool = True, slowdown: float = 1.0) -> Iterator:
+                 policy: bool = True, slowdown: float = 1.0, stream: bool = False) -> Iterator:
     """A local plant of ``task`` under ``client``'s agent, closed (with its session) on exit.
 
     Args:
@@ -93,6 +94,9 @@ def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
         realtime: pace the plant to the wall clock.
         slowdown: with ``realtime``, run the plant at ``1 / slowdown`` of real time (S times
             the planning time per simulated second: a machine S times faster).
+        stream: over gRPC, one Control call (:class:`~.control_plant.ControlPlant`: the state
+            every physics step, the newest policy back, the server planning in the
+            background) instead of a SetState and a GetPolicy per control step.
         policy: evaluate the server's policy at the plant (False: ask for every physics step's
             action, as MJPC's clients do).
 
@@ -122,6 +126,10 @@ def remote_plant(client: RemoteAgent, task: Task, *, zenoh: bool = False,
         except BaseException:
             streams.close()
             raise
+    elif stream:
+        from recede.server.tools.plants.control_plant import ControlPlant
+
+        plant = ControlPlant(client, task, realtime=realtime, slowdown=slowdown)
     else:
         plant = RemotePlant(client, task, background=background, realtime=realtime,
                             policy=policy, slowdown=slowdown)

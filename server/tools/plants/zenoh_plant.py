@@ -47,7 +47,7 @@ class ZenohPlant(RemotePlant):
         task: the task, built locally.
         streams: a Zenoh session on the agent's server (``client.open_streams()``).
         realtime: pace the loop to wall-clock time, as a robot's control loop runs: the plant
-            sends its state once per control step, never waits, and evaluates the newest policy
+            sends its state after every physics step, never waits, and evaluates the newest policy
             received on the ``policy`` stream at every physics step (with ``policy=False``: the
             latest action received, sending its state every physics step); the task state is
             the latest answer received.
@@ -86,14 +86,12 @@ class ZenohPlant(RemotePlant):
             self._fetch_policy()
 
     def planner_step(self, iterations: int = 1) -> None:
-        """The server plans in the background; evaluating its policy, the plant sends its state.
+        """The server plans in the background: the plant adopts the newest answer it has.
 
-        That is once per control step (the control rate), with the newest answer adopted first;
-        in the other modes states go out with every physics step.
+        Its states go out with every physics step (:meth:`step`), in every mode.
         """
         if self.uses_policy:
             self._adopt_arrived()
-            self._publish()
 
     def get_action(self) -> np.ndarray:
         """The newest policy's action at the plant's time and state (or the last action)."""
@@ -169,6 +167,8 @@ class ZenohPlant(RemotePlant):
         self._action = self.get_action() if self.uses_policy else np.asarray(self._exchange())
         self.data.ctrl[:] = self._action
         mujoco.mj_step(self.model, self.data)
+        if self.uses_policy:  # the newest state for the next iteration, waiting for nothing
+            self._publish()
         self._pace()
         return self.state
 
