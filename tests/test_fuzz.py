@@ -266,7 +266,10 @@ def test_every_rpc_answers_random_requests_precisely(env):
         request = data.draw(strategies[method], label="request")
         t0 = time.monotonic()
         try:
-            getattr(env.stub, method)(request, timeout=CALL_TIMEOUT)
+            if SERVICE.methods_by_name[method].client_streaming:  # Control: the request, then end
+                list(getattr(env.stub, method)(iter([request]), timeout=CALL_TIMEOUT))
+            else:
+                getattr(env.stub, method)(request, timeout=CALL_TIMEOUT)
             code = "OK"
         except grpc.RpcError as e:
             code = e.code().name
