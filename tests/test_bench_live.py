@@ -45,7 +45,7 @@ def test_a_live_run_over_both_transports_records_sane_values(first_run):
     assert first_run.code == (1 if failed else 0)
     cpus = os.cpu_count()
     steps = round(SIM_S / PHYSICS_DT)
-    for transport, r in runs.items():
+    for r in runs.values():
         assert r["task"] == "particle" and r["planner"] == "sampling", r
         assert isinstance(r["success"], bool) and r["reason"], r
         assert r["sim_time"] == pytest.approx(SIM_S)

@@ -62,6 +62,7 @@ from recede.server.engine.planners import (
     settings_numerics,
 )
 from recede.server.engine.planning import build_planning
+from recede.server.engine.prediction import PlantClock, advance
 from recede.server.engine.registry import load_task
 from recede.server.engine.settings import AgentSettings, to_numerics
 from recede.server.engine.spec import SelectionParameter
@@ -144,6 +145,7 @@ class Agent:
         self._listeners = Listeners()
         self._sequence = 0  # state changes so far
         self._state_arrived = time.monotonic()  # when the latest state came (for its age)
+        self._clock = PlantClock()  # how fast the plant's time runs (agent_predict)
         self.planner: Planner | None = None
         self._build_planner(planner, settings, planner_seed)
         self._config = self._defaults
@@ -155,6 +157,7 @@ class Agent:
         old, self.planner = self.planner, built.planner
         self.settings: AgentSettings = built.settings
         self.planning_model = built.model
+        self._predicting = mujoco.MjData(built.model)  # scratch for agent_predict
         self._defaults = built.defaults
         if old is not None:
             old.close()
@@ -213,6 +216,7 @@ class Agent:
         """Records a new state snapshot and tells the listeners (holding the state lock)."""
         self._state = state
         self._state_arrived = time.monotonic()
+        self._clock.observe(state.time, self._state_arrived)
         self._sequence += 1
         self._versioned = (state, self._sequence)
         if self._listeners:
@@ -457,12 +461,27 @@ class Agent:
                 self._check_open(done, cancel if done else None)
                 # The start state's age: how stale the plan's start is when planning begins.
                 age = time.monotonic() - self._state_arrived
-                stats = dataclasses.replace(self.planner.optimize(self._state, self._config),
-                                            state_age=age)
+                start = self._predicted_start(age)
+                stats = dataclasses.replace(self.planner.optimize(start, self._config),
+                                            state_age=age, predicted=start.time - self._state.time)
                 self._stats = stats
                 if self._listeners:
                     self._listeners.notify(self, "on_iteration", stats)
             return stats
+
+    def _predicted_start(self, age: float) -> State:
+        """The state to plan from: the latest, or the one predicted for when the plan will act.
+
+        The prediction (``agent_predict``, background planning only) is
+        :func:`~recede.server.engine.prediction.advance` of the latest state.
+        """
+        if not (self.settings.predict and self._background is not None):
+            return self._state
+        took = self._stats.total_seconds if self._stats is not None else 0.0
+        # At most half the horizon ahead: a plan must still cover the plant's present.
+        lead = min(self._clock.rate * (age + took), 0.5 * self.settings.horizon)
+        return advance(self.planning_model, self._predicting, self._state, self.planner.policy,
+                       lead)
 
     @property
     def stats(self) -> IterationStats | None:

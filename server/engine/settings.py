@@ -202,6 +202,12 @@ class AgentSettings:
     # A cheaper planning model: the constraint solver of the copy the planner rolls out (the
     # plant keeps the task's). Fewer iterations stop the solver before it converges, which costs
     # accuracy only in contact-rich states; 0 keeps the model's own opt values.
+    predict: int = setting(
+        0, kind=int, choices={0: "off", 1: "on"},
+        doc="background planning starts from the state predicted for when its plan will act "
+        "(the state's age plus the last iteration's time, at the plant's measured rate), "
+        "simulated under the current policy on the planning model",
+    )
     solver_iterations: int = setting(
         0, kind=int, lower=0, upper=1000,
         doc="constraint-solver iterations of the planning model (opt.iterations; 0 keeps the "

@@ -88,6 +88,7 @@ class PlannerStats:
     phases: dict
     iterations_per_second: float
     state_age_seconds: float = 0.0
+    predicted_seconds: float = 0.0
 
 
 def stats_from_message(message: pb.PlannerStats) -> PlannerStats:
@@ -95,7 +96,7 @@ def stats_from_message(message: pb.PlannerStats) -> PlannerStats:
     return PlannerStats(message.iterations, message.best_return, message.nominal_return,
                         message.improvement, message.failed, message.iteration_seconds,
                         dict(message.phases), message.iterations_per_second,
-                        message.state_age_seconds)
+                        message.state_age_seconds, message.predicted_seconds)
 
 
 def state_fields(message: pb.State) -> dict:
@@ -145,6 +146,7 @@ def stats_message(stats: object | None, rate: float = 0.0,
         iterations_per_second=rate,
         planning_error=planning_error,
         state_age_seconds=stats.state_age,
+        predicted_seconds=stats.predicted,
     )
 
 

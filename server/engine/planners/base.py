@@ -157,6 +157,8 @@ class IterationStats:
         phases: wall time of each phase of the iteration (s), by name.
         state_age: wall time from the start state's arrival (a set, an update or a step of the
             agent's plant) to the iteration's start (s); 0 for a planner called directly.
+        predicted: simulated time the start state was advanced before planning (s;
+            ``agent_predict``), 0 when it was not.
     """
 
     iteration: int
@@ -170,6 +172,7 @@ class IterationStats:
     total_seconds: float
     phases: Mapping[str, float] = field(default_factory=dict)
     state_age: float = 0.0
+    predicted: float = 0.0
 
 
 def line_search_steps(n: int, smallest: float) -> np.ndarray:
