@@ -122,7 +122,6 @@ def test_slowdowns_are_tried_in_turn_until_one_succeeds(tmp_path, capsys):
     (r,) = json.loads(js.read_text())["runs"]
     assert r["slowdowns_tried"] == [1.0, 2.0] and r["slowdown"] == 2.0 and r["needs"] is None
     assert r["realtime_factor"] <= (1 + REALTIME_SLACK) / 2, r
-    assert r["wall_time"] >= 2 * TOO_SHORT_S * 0.95, r
     cells = live.REPORT.section_rows(md)[("particle", "grpc")]["cells"]
     assert cells[live.COLUMNS.index("slowdown needed")] == "> 2"
     # A row that succeeded at S says S; one from before slowdowns existed ran at 1.

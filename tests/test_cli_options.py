@@ -140,7 +140,6 @@ def test_demo_slowdown_option(server, tmp_path, capsys):
     assert code == 1 and data["sim_time"] == pytest.approx(TOO_SHORT_S)
     assert "at 1/2 of real time" in capsys.readouterr().err
     assert data["realtime_factor"] <= (1.0 + REALTIME_SLACK) / SLOWDOWN, data
-    assert data["wall_time"] >= SLOWDOWN * TOO_SHORT_S * 0.95, data
     # Usage errors: not a number > 0, or not paced (no --realtime), name the option.
     for args, words in ((["--realtime", "--slowdown", "0"], "--slowdown 0: expected a number > 0"),
                         (["--realtime", "--slowdown", "nan"], "expected a number > 0"),

@@ -373,17 +373,22 @@ def test_the_planner_dropdown_switches_the_planner(live):
 def test_the_settings_panel_sets_a_planner_setting_and_follows_the_planner(live):
     # The panel is built from ListPlanners' declarations: sampling_representation's choices
     # make a dropdown; picking one sets it over gRPC (the other settings kept).
-    live.page.get_by_text("Planner settings: sampling", exact=True).click()  # expand it
+    # The planner as this test needs it (the dropdown test before it switched to iLQG); the
+    # panel follows a switch made elsewhere.
+    live.agent.set_planner("sampling")
+    title = live.page.get_by_text("Planner settings: sampling", exact=True)
+    title.wait_for(timeout=DEADLINE * 1e3)
+    title.click()  # expand it
     row = _row(live.page, "sampling_representation")
 
     def pick() -> bool:
         # The panel redraws as plots update, which can close an open dropdown: open and pick
         # again until the click lands.
-        row.scroll_into_view_if_needed()  # the panel's last folder, below the plots
-        row.locator("input").first.click()
         try:
+            row.scroll_into_view_if_needed(timeout=2000)  # the last folder, below the plots
+            row.locator("input").first.click(timeout=2000)  # redrawn meanwhile: try again
             live.page.get_by_role("option", name="linear", exact=True).click(timeout=2000)
-        except Exception:  # playwright's TimeoutError: closed before the click
+        except Exception:  # playwright's TimeoutError: closed or redrawn before the click
             live.page.keyboard.press("Escape")
             return False
         return True
