@@ -670,3 +670,36 @@ def test_a_kept_policy_keeps_the_stamp_of_the_iteration_that_published_it():
     stats = agent.planner_step()
     assert stats.iteration == 2
     assert agent.stamped_policy() is first
+
+
+def test_a_new_plans_rollout_is_stacked_after_the_candidates_whole():
+    # CE and MPPI publish a plan none of the candidates is; its own rollout joins the batch the
+    # candidate traces are read from: every per-knot array concatenated, the constant task state
+    # the first batch's, all of it copied.
+    from recede.server.engine.planners.base import stack_rollouts
+    from recede.server.engine.task import Rollout
+
+    rng = np.random.default_rng(0)
+    T = 4
+
+    def batch(B: int, mocap_pos: np.ndarray) -> Rollout:
+        return Rollout(time=rng.random((B, T)), qpos=rng.random((B, T, 2)),
+                       qvel=rng.random((B, T, 2)), act=rng.random((B, T, 1)),
+                       ctrl=rng.random((B, T, 2)), sensordata=rng.random((B, T, 5)),
+                       mocap_pos=mocap_pos, mocap_quat=rng.random((1, 4)),
+                       userdata=rng.random(2), sensor_slices={"s": slice(1, 3)})
+
+    goal = rng.random((1, 3))
+    first, second = batch(3, goal), batch(1, rng.random((1, 3)))
+    stacked = stack_rollouts(first, second)
+    assert stacked.shape == (4, T)
+    for name in ("time", "qpos", "qvel", "act", "ctrl", "sensordata"):
+        np.testing.assert_array_equal(getattr(stacked, name), np.concatenate(
+            [getattr(first, name), getattr(second, name)]), err_msg=name)
+    for name in ("mocap_pos", "mocap_quat", "userdata"):
+        np.testing.assert_array_equal(getattr(stacked, name)[3, T - 1],
+                                      getattr(first, name)[0, 0], err_msg=name)
+    np.testing.assert_array_equal(stacked.sensor("s"), stacked.sensordata[..., 1:3])
+    first.qpos[0, 0, 0] = -7.0  # the first batch's buffers, reused by the next iteration
+    goal[0, 0] = -7.0  # and its constant task state
+    assert stacked.qpos[0, 0, 0] != -7.0 and stacked.mocap_pos[0, 0, 0, 0] != -7.0
