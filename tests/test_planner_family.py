@@ -161,6 +161,12 @@ def test_cross_entropy_refits_mean_and_variance_to_the_elites():
     np.testing.assert_allclose(plan, candidates[[1, 4]].mean(axis=0), rtol=0, atol=_TOL)
     np.testing.assert_allclose(planner.variance, candidates[[1, 4]].var(axis=0, ddof=1),
                                rtol=0, atol=_TOL)
+    # Every candidate failed: the plan is the nominal (row 0), reported as candidate 0.
+    before = planner.variance.copy()
+    plan, index = planner.update_nominal(candidates, np.full(6, np.inf))
+    np.testing.assert_array_equal(plan, candidates[0])
+    assert index == 0
+    np.testing.assert_array_equal(planner.variance, before)
     # One elite: the mean is that candidate and the variance is kept.
     before = planner.variance.copy()
     plan, _ = planner.update_nominal(candidates, np.array([np.inf] * 5 + [1.0]))
@@ -646,13 +652,16 @@ def test_shared_settings_are_reported_where_settings_are_listed():
     (19, 0, 2),    # 19 // 10 = 1: at least 2
     (20, 0, 2),
     (30, 0, 3),
+    (35, 0, 3),    # whole candidates: 35 // 10
     (2, 0, 2),     # as many as the candidates
+    (10, 1, 1),    # one, as given
     (10, 4, 4),    # given
     (10, 11, 10),  # at most N
     (3, 5, 3),
 ])
 def test_the_elite_count_at_its_boundaries(trajectories, n_elite, elites):
-    assert CrossEntropySettings(trajectories=trajectories, n_elite=n_elite).elites == elites
+    got = CrossEntropySettings(trajectories=trajectories, n_elite=n_elite).elites
+    assert got == elites and isinstance(got, int)
 
 
 def test_a_kept_policy_keeps_the_stamp_of_the_iteration_that_published_it():
