@@ -131,6 +131,26 @@ def test_slowdowns_are_tried_in_turn_until_one_succeeds(tmp_path, capsys):
     assert "--slowdown 0: expected numbers > 0" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("met", "factor", "slowdown", "success"), [
+    (True, 1.0, 1.0, True), (True, 0.96, 1.0, True),
+    (True, 0.92, 1.0, False),   # the walker's 0.92x: the plant fell behind the wall clock
+    (True, 0.49, 2.0, True), (True, 0.46, 2.0, False),  # measured against its own pace
+    (False, 1.0, 1.0, False)])
+def test_a_live_run_succeeds_when_its_task_does_and_its_plant_kept_the_clock(
+        met, factor, slowdown, success):
+    result = SimpleNamespace(success=SimpleNamespace(success=met, reason="goal reached"),
+                             realtime_factor=factor)
+    verdict = live._verdict(result, slowdown)
+    assert verdict["success"] is success
+    assert verdict["reason"].startswith("goal reached")
+    fell_behind = met and not success
+    assert ("the plant kept only" in verdict["reason"]) is fell_behind, verdict
+    if fell_behind:
+        assert f"{factor * slowdown:.2f}x of its pace" in verdict["reason"]
+    assert live._verdict(SimpleNamespace(success=None, realtime_factor=0.5), 1.0) == {
+        "success": None, "reason": None}
+
+
 def test_help_documents_the_options(capsys):
     with pytest.raises(SystemExit) as done:
         main(["bench", "live", "--help"])

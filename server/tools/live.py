@@ -16,8 +16,9 @@ to the wall clock, twice, each time with its own agent on that server:
 Both are driven by :func:`recede.server.tools.demo.run_closed_loop`, so success is the task's
 own criterion, judged as in ``recede demo``. Per run it records:
 
-* ``success`` and the criterion's words; ``realtime_factor`` (sim time / wall time: below 1, the
-  plant could not keep up with the wall clock);
+* ``success`` and the criterion's words: the task's criterion met, and the plant's clock kept
+  (a real-time factor of at least :data:`CLOCK_KEPT` of its pace: a robot's loop cannot fall
+  behind); ``realtime_factor`` (sim time / wall time);
 * ``iterations_per_second`` and ``iterations_per_control_step``: the planner iterations the
   server ran during the run (``GetPlannerStats`` before and after);
 * ``plan_age``: how old the plan is whose action the plant applies, p50/p99 in ms and, where it
@@ -353,6 +354,24 @@ class _Instrumented:
 # -- one run, one task, the bench ----------------------------------------------------------------
 
 
+#: A live plant must keep its clock: a run slower than this share of its pace (real time, or
+#: 1/S of it) fails, whatever the task's criterion says (a robot's loop cannot fall behind).
+CLOCK_KEPT = 0.95
+
+
+def _verdict(result, slowdown: float) -> dict:
+    """``success`` and ``reason`` of a live run: the task's criterion, and the plant's clock."""
+    if result.success is None:
+        return {"success": None, "reason": None}
+    success, reason = bool(result.success.success), result.success.reason
+    pace = result.realtime_factor * slowdown  # 1: the plant kept its pace exactly
+    if pace < CLOCK_KEPT:
+        success = False
+        reason = (f"{reason}; the plant kept only {pace:.2f}x of its pace "
+                  f"(needs {CLOCK_KEPT:g}x)")
+    return {"success": success, "reason": reason}
+
+
 def _error_row(task: str, transport: str, error: BaseException, slowdown: float = 1.0) -> dict:
     return {"task": task, "transport": transport, "planner": "-", "slowdown": slowdown,
             "success": False,
@@ -433,8 +452,7 @@ def live_run(address: str, server_pid: int, task: Task, transport: str,
     return {
         "task": result.task, "transport": transport, "planner": result.planner,
         "slowdown": slowdown,
-        "success": None if result.success is None else bool(result.success.success),
-        "reason": None if result.success is None else result.success.reason,
+        **_verdict(result, slowdown),
         "sim_time": result.sim_time, "wall_time": result.wall_time,
         "realtime_factor": result.realtime_factor, "control_timestep": result.control_timestep,
         "physics_steps": driven.physics_steps, "iterations": iterations,
