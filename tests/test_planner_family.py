@@ -161,6 +161,11 @@ def test_cross_entropy_refits_mean_and_variance_to_the_elites():
     np.testing.assert_allclose(plan, candidates[[1, 4]].mean(axis=0), rtol=0, atol=_TOL)
     np.testing.assert_allclose(planner.variance, candidates[[1, 4]].var(axis=0, ddof=1),
                                rtol=0, atol=_TOL)
+    # Ties are broken by the candidate's index (the nominal first), whatever the batch's size.
+    many = _agent("cross_entropy", cross_entropy_trajectories=64, cross_entropy_n_elite=3).planner
+    tied = np.random.default_rng(1).normal(size=(64, 10, 2))
+    plan, _ = many.update_nominal(tied, np.tile([1.0, 2.0], 32))
+    np.testing.assert_allclose(plan, tied[[0, 2, 4]].mean(axis=0), rtol=0, atol=_TOL)
     # Every candidate failed: the plan is the nominal (row 0), reported as candidate 0.
     before = planner.variance.copy()
     plan, index = planner.update_nominal(candidates, np.full(6, np.inf))
