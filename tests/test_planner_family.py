@@ -125,6 +125,12 @@ def test_the_work_bound_counts_the_new_plans_rollout():
         _agent("mppi", **settings, mppi_trajectories=fits + 1)
     assert PLANNERS["sample_gradient"].candidates(PLANNERS["sample_gradient"].settings_type(
         samples=7, trajectories=3)) == 7
+    from recede.server.engine.planners.robust import RobustSettings
+
+    sg = PLANNERS["sample_gradient"]
+    copies = RobustSettings(repetitions=3, mass=(0.9, 1.1))
+    assert sg.candidates(sg.settings_type(samples=7, trajectories=3), copies) == 21
+    assert sg.candidates(sg.settings_type(samples=7), RobustSettings(repetitions=1)) == 7
 
 
 def test_the_work_bound_counts_every_robust_copy():
@@ -280,8 +286,8 @@ def test_sample_gradient_steps_toward_the_better_samples():
     planner = agent.planner
     rng = np.random.default_rng(3)
     theta = np.full((10, 2), 0.1)
-    candidates = theta + 0.05 * rng.normal(size=(12, 10, 2))
-    candidates[0] = theta
+    candidates = theta + 0.5 * rng.normal(size=(12, 10, 2))  # wide: the longest step leaves
+    candidates[0] = theta                                      # the control range
     g = rng.normal(size=(10, 2))
     returns = np.einsum("ksu,su->k", candidates - theta, g)
     plan, index = planner.update_nominal(candidates, returns)
@@ -295,6 +301,39 @@ def test_sample_gradient_steps_toward_the_better_samples():
     steps = np.array([2.0, 1e-3])[:, None, None] / 0.05
     np.testing.assert_allclose(planner._gradient_values,
                                np.clip(theta + steps * expected, [-1, -2], [1, 2]), atol=_TOL)
+    # The longest step leaves the control range on both sides: the candidates stay inside it.
+    unclipped = theta + steps[0] * expected
+    assert (unclipped < [-1, -2]).any() and (unclipped > [1, 2]).any()
+    assert (planner._gradient_values[0] == [-1, -2]).any()
+    assert (planner._gradient_values[0] == [1, 2]).any()
+
+
+def test_sample_gradient_ranks_tied_returns_by_candidate_index():
+    # 40 samples (beyond numpy's small-array insertion sort): tied returns are ranked in the
+    # candidates' order, so the direction does not depend on the sort's algorithm.
+    agent = _agent("sample_gradient", sample_gradient_samples=41, sample_gradient_trajectories=1,
+                   sample_gradient_exploration=0.05)
+    planner = agent.planner
+    rng = np.random.default_rng(5)
+    theta = np.zeros((10, 2))
+    candidates = theta + 0.05 * rng.normal(size=(41, 10, 2))
+    candidates[0] = theta
+    returns = np.tile([1.0, 2.0], 21)[:41]
+    planner.update_nominal(candidates, returns)
+    n = 40
+    ranks = np.empty(n, dtype=int)
+    ranks[[*range(0, n, 2), *range(1, n, 2)]] = np.arange(n)  # the 1.0s first, in order
+    expected = np.tensordot(nes_utilities(n)[ranks], candidates[:n] - theta, axes=1) / n
+    np.testing.assert_allclose(planner._direction, expected, atol=_TOL)
+
+
+def test_sample_gradient_with_no_exploration_builds_no_gradient():
+    agent = _agent("sample_gradient", sample_gradient_samples=6, sample_gradient_trajectories=2,
+                   sample_gradient_exploration=0.0)
+    agent.planner_step()
+    agent.planner_step()
+    assert agent.planner._gradient_values is None and agent.planner._direction is None
+    assert np.isfinite(agent.stats.best_return)
 
 
 def test_sample_gradient_filter_mixes_the_previous_direction():
@@ -314,11 +353,20 @@ def test_sample_gradient_filter_mixes_the_previous_direction():
                                theta + 2.0 / 0.1 * (0.25 * d2 + 0.75 * d1), atol=_TOL)
 
 
-def test_gradient_candidates_are_resampled_into_the_next_iteration(monkeypatch):
-    agent = _agent("sample_gradient", sample_gradient_samples=8, sample_gradient_trajectories=3)
+@pytest.mark.parametrize(("samples", "trajectories", "G"), [(8, 3, 3), (6, 1, 1), (4, 10, 3)])
+def test_gradient_candidates_are_resampled_into_the_next_iteration(monkeypatch, samples,
+                                                                   trajectories, G):
+    # G = min(trajectories, samples - 1) gradient candidates, the last of the batch.
+    agent = _agent("sample_gradient", sample_gradient_samples=samples,
+                   sample_gradient_trajectories=trajectories)
     planner = agent.planner
+    built_at = agent.state.time
     agent.planner_step()
-    nodes, values = planner._gradient_nodes.copy(), planner._gradient_values.copy()
+    # They were built at the nodes of the iteration's start.
+    nodes = built_at + planner._knots.node_offsets
+    np.testing.assert_allclose(planner._gradient_nodes, nodes, atol=_TOL)
+    values = planner._gradient_values.copy()
+    assert len(values) == G
     for _ in range(3):
         agent.step()
     seen = {}
@@ -333,9 +381,9 @@ def test_gradient_candidates_are_resampled_into_the_next_iteration(monkeypatch):
     # Oracle: each old gradient candidate as a spline policy, read at the new nodes.
     new_nodes = agent.state.time + planner._knots.node_offsets
     lo, hi = planner.problem.ctrl_lower, planner.problem.ctrl_upper
-    for j in range(3):
+    for j in range(G):
         resampled = SplinePolicy(nodes, values[j], 2, lo, hi).actions(new_nodes)
-        np.testing.assert_allclose(seen["candidates"][5 + j], resampled, atol=_TOL)
+        np.testing.assert_allclose(seen["candidates"][samples - G + j], resampled, atol=_TOL)
 
 
 def test_sample_gradient_without_gradient_candidates_is_sampling_in_action_units():
