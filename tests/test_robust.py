@@ -44,7 +44,6 @@ def test_the_copies_really_differ_and_the_planning_model_does_not():
     nominal = agent.planning_model.body_mass
     assert np.all(masses[:, 1:] >= 0.5 * nominal[1:]) and np.all(masses[:, 1:] <= 2 * nominal[1:])
     np.testing.assert_array_equal(nominal, agent.model.body_mass)
-    assert agent.planner.stats if hasattr(agent.planner, "stats") else True
 
 
 @pytest.mark.parametrize(("redraw", "draws"), [(0, 1), (1, 5), (2, 3)])
@@ -177,3 +176,98 @@ def test_the_cvar_tail_is_ceil_alpha_k_at_its_boundaries(alpha, tail):
     returns = np.array([[5.0, 1.0, 4.0, 2.0, 3.0]])  # K = 5
     expected = np.sort(returns[0])[::-1][:tail].mean()
     np.testing.assert_allclose(risk_scores(returns, CVAR, alpha), [expected], rtol=0, atol=0)
+
+
+# -- the parts, at their edges (mutation testing found them untested) ----------------------------
+
+
+def test_the_range_settings_default_to_no_change_and_take_two_positive_scales():
+    from recede.server.engine.planners.robust import ROBUST_PREFIX, RobustSettings
+    from recede.server.engine.settings import SettingsError, documented, parse_settings
+
+    assert ROBUST_PREFIX == "robust"
+    default = RobustSettings()
+    assert (default.mass, default.friction, default.gain) == ((1.0, 1.0),) * 3
+    assert not default.enabled
+    for name in ("mass", "friction", "gain"):
+        parsed = parse_settings(RobustSettings, "robust", {f"robust_{name}": [0.5, 2.0]})
+        assert getattr(parsed, name) == (0.5, 2.0) and isinstance(getattr(parsed, name), tuple)
+        assert parsed.enabled
+        for bad, words in (([0.0, 1.0], "must be > 0.0"), ([-1.0, 1.0], "must be > 0.0"),
+                           ([1.0], "takes 2 value"), ([1.0, 1.0, 1.0], "takes 2 value")):
+            with pytest.raises(SettingsError, match=words):
+                parse_settings(RobustSettings, "robust", {f"robust_{name}": bad})
+    docs = {d.name: d for d in documented(RobustSettings, "robust")}
+    for name in ("robust_mass", "robust_friction", "robust_gain"):
+        assert docs[name].doc and "scale factors 'lo hi'" in docs[name].doc
+        assert docs[name].default == (1.0, 1.0) and docs[name].count == (2, 2)
+        assert docs[name].lower == 0.0 and docs[name].lower_open
+
+
+def test_the_cvar_of_a_batch_is_taken_per_candidate():
+    returns = np.array([[1.0, 5.0, 3.0, 2.0], [4.0, 0.0, 8.0, 6.0]])
+    np.testing.assert_array_equal(risk_scores(returns, CVAR, 0.5), [4.0, 7.0])
+
+
+def test_ou_wrenches_have_the_stationary_std_and_the_correlation_of_their_time_constant():
+    from recede.server.engine.planners.robust import ou_wrenches
+
+    rng = np.random.default_rng(0)
+    std, rate, dt = 2.0, 0.05, 0.01
+    w = ou_wrenches(rng, 400, 60, 3, std, rate, dt)
+    assert w.shape == (400, 60, 3, 6)
+    assert not w[:, :, 0].any() and not w[:, 0].any()  # the world, and the first step: none
+    rho = np.exp(-dt / rate)
+    # w_1 = sigma e_1: std sigma; far from the start the process is stationary with std `std`.
+    sigma = std * np.sqrt(1 - rho**2)
+    np.testing.assert_allclose(w[:, 1, 1:].std(), sigma, rtol=0.05)
+    late = w[:, 40:, 1:]
+    np.testing.assert_allclose(late.std(), std, rtol=0.05)
+    # Lag-one correlation rho, lag-three rho^3: the recursion w_t = rho w_(t-1) + sigma e_t.
+    for lag in (1, 3):
+        corr = np.mean(w[:, 40:-lag, 1:] * w[:, 40 + lag:, 1:]) / np.mean(late[:, :-lag] ** 2)
+        np.testing.assert_allclose(corr, rho**lag, atol=0.03)
+
+
+def test_the_copies_scale_masses_frictions_and_gains_within_their_ranges_and_share_nothing():
+    from recede.server.engine.planners.robust import RandomisedModels, RobustSettings
+    from recede.server.engine.registry import load_task
+
+    model = load_task("cartpole").model
+    before = (model.body_mass.copy(), model.geom_friction.copy(),
+              model.actuator_gainprm.copy())
+    settings = RobustSettings(repetitions=3, mass=(0.5, 0.6), friction=(2.0, 3.0),
+                              gain=(1.5, 1.6), xfrc=0.5)
+    models = RandomisedModels(model, settings)
+    assert models.xfrc is None and models.draws == 0
+    models.draw(np.random.default_rng(0), 7)
+    assert models.draws == 1
+    for c in models.copies:
+        assert c is not model and c.body_mass is not model.body_mass
+        moving = model.body_mass > 0
+        mass = c.body_mass[moving] / model.body_mass[moving]
+        assert ((0.5 <= mass) & (mass <= 0.6)).all()
+        friction = c.geom_friction[:, 0] / model.geom_friction[:, 0]
+        assert ((2.0 <= friction) & (friction <= 3.0)).all()
+        np.testing.assert_allclose(c.geom_friction / model.geom_friction, friction[:, None] *
+                                   np.ones(3))
+        gain = c.actuator_gainprm[:, 0] / model.actuator_gainprm[:, 0]
+        assert ((1.5 <= gain) & (gain <= 1.6)).all()
+    # The planning model itself is never changed.
+    np.testing.assert_array_equal(model.body_mass, before[0])
+    np.testing.assert_array_equal(model.geom_friction, before[1])
+    np.testing.assert_array_equal(model.actuator_gainprm, before[2])
+    # Pushes: one wrench sequence per copy, repeated candidate-major for a batch.
+    assert models.xfrc.shape == (3, 7, model.nbody, 6)
+    copies, xfrc = models.batch(2)
+    assert len(copies) == 6 and copies[4] is models.copies[1]
+    assert xfrc.shape == (6, 7, model.nbody, 6)
+    np.testing.assert_array_equal(xfrc[4], models.xfrc[1])
+    np.testing.assert_array_equal(xfrc[2], models.xfrc[2])
+    # A small push is still a push; none is none.
+    small = RandomisedModels(model, RobustSettings(repetitions=2, xfrc=0.5))
+    small.draw(np.random.default_rng(1), 5)
+    assert small.xfrc is not None and small.xfrc.any()
+    calm = RandomisedModels(model, RobustSettings(repetitions=2, mass=(0.9, 1.1)))
+    calm.draw(np.random.default_rng(1), 5)
+    assert calm.xfrc is None and calm.batch(3)[1] is None
