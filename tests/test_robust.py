@@ -271,3 +271,83 @@ def test_the_copies_scale_masses_frictions_and_gains_within_their_ranges_and_sha
     calm = RandomisedModels(model, RobustSettings(repetitions=2, mass=(0.9, 1.1)))
     calm.draw(np.random.default_rng(1), 5)
     assert calm.xfrc is None and calm.batch(3)[1] is None
+
+
+def test_robust_sampling_reranked_count_at_its_edges():
+    import copy as copying
+    import pickle
+
+    from recede.server.engine.planners.robust_sampling import RobustSamplingSettings
+    from recede.server.engine.planners.sampling import SamplingSettings
+
+    def reranked(candidates, N=16, K=5):
+        return RobustSamplingSettings(repetitions=K, candidates=candidates,
+                                      sampling=SamplingSettings(trajectories=N)).reranked
+
+    assert (reranked(-1), reranked(0), reranked(1), reranked(7)) == (3, 0, 1, 7)
+    assert reranked(-1, N=3) == 1  # at least one
+    # A copy, a pickle: the sampling settings are its own field, not a lookup that recurses.
+    s = RobustSamplingSettings(repetitions=2, sampling=SamplingSettings(trajectories=8))
+    for again in (copying.copy(s), copying.deepcopy(s), pickle.loads(pickle.dumps(s))):
+        assert again == s and again.trajectories == 8
+    bare = object.__new__(RobustSamplingSettings)  # as a copy starts: no recursion
+    with pytest.raises(AttributeError, match="trajectories"):
+        bare.trajectories  # noqa: B018
+
+
+def test_robust_sampling_scores_the_best_on_the_copies_and_the_winner_is_theirs(monkeypatch):
+    import recede.server.engine.planners.robust_sampling as module
+
+    agent = _agent("robust_sampling", robust_candidates=2, robust_risk=1, robust_alpha=0.5)
+    planner = agent.planner
+    calls, scored = [], []
+    engine_rollout = planner.problem.engine.rollout
+
+    def rollout(start, actions, models=None, xfrc=None):
+        calls.append((len(actions), models, xfrc))
+        return engine_rollout(start, actions, models, xfrc)
+
+    def risk(returns, kind, alpha):  # the copies' returns of the 2 re-ranked: the second wins
+        scored.append((returns.shape, kind, alpha))
+        return np.array([5.0, 1.0])
+
+    monkeypatch.setattr(planner.problem.engine, "rollout", rollout)
+    monkeypatch.setattr(module, "risk_scores", risk)
+    seen = {}
+    original = planner._score
+
+    def score(*args):
+        out = original(*args)
+        seen["order"] = np.argsort(out[1].returns, kind="stable")[:2]
+        return out
+
+    monkeypatch.setattr(planner, "_score", score)
+    stats = agent.planner_step()
+    # Two re-ranked candidates (the nominal may cut the list: then none is re-ranked).
+    if 0 in seen["order"][:1]:
+        pytest.skip("the nominal was the best: nothing to re-rank")  # seed 0 does not do this
+    (n, models, xfrc), (n_noisy, noisy_models, noisy_xfrc) = calls[0], calls[1]
+    assert n == 16 and models is None and xfrc is None  # the candidates, on the model itself
+    K = planner.settings.repetitions
+    assert n_noisy == 2 * K and len(noisy_models) == 2 * K and noisy_xfrc.shape[0] == 2 * K
+    assert scored == [((2, K), 1, 0.5)]  # the settings' risk and alpha
+    assert stats.winner == int(seen["order"][1]) and stats.rollouts == 16 + 2 * K
+    # Every re-ranked candidate failed on the copies: the plan is the nominal.
+    monkeypatch.setattr(module, "risk_scores", lambda r, k, a: np.full(len(r), np.inf))
+    agent.planner_step()
+    assert agent.stats.winner == 0 and planner._robust_winner is None
+
+
+def test_a_copied_rollout_owns_its_arrays_and_keeps_the_task_state():
+    from recede.server.engine.planners.robust_sampling import _copy
+
+    agent = _agent("robust_sampling")
+    agent.planner_step()
+    rollout = agent.planner._candidates
+    copied = _copy(rollout)
+    for name in ("time", "qpos", "qvel", "act", "ctrl", "sensordata"):
+        np.testing.assert_array_equal(getattr(copied, name), getattr(rollout, name))
+        assert not np.shares_memory(getattr(copied, name), getattr(rollout, name))
+    for name in ("mocap_pos", "mocap_quat", "userdata"):
+        np.testing.assert_array_equal(getattr(copied, name), getattr(rollout, name))
+    np.testing.assert_array_equal(copied.sensor("trace0"), rollout.sensor("trace0"))

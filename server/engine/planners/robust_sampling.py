@@ -58,8 +58,7 @@ class RobustSamplingSettings(RobustSettings):
 
     def __getattr__(self, name: str) -> Any:
         # Predictive sampling reads its settings from the planner's: they are the sampling_* ones.
-        if name == "sampling":
-            raise AttributeError(name)
+        # (``sampling`` itself never gets here: the InitVar's default is a class attribute.)
         return getattr(self.sampling, name)
 
     @property
