@@ -131,6 +131,8 @@ def test_the_work_bound_counts_the_new_plans_rollout():
     copies = RobustSettings(repetitions=3, mass=(0.9, 1.1))
     assert sg.candidates(sg.settings_type(samples=7, trajectories=3), copies) == 21
     assert sg.candidates(sg.settings_type(samples=7), RobustSettings(repetitions=1)) == 7
+    # Copies asked for but nothing perturbed: robust mode is off, one rollout per candidate.
+    assert sg.candidates(sg.settings_type(samples=7), RobustSettings(repetitions=3)) == 7
 
 
 def test_the_work_bound_counts_every_robust_copy():

@@ -38,8 +38,8 @@ from recede.server.engine.settings import setting
 MEAN, WORST, CVAR = 0, 1, 2
 
 
-def _range(doc: str):
-    return setting((1.0, 1.0), kind=tuple, lower=0.0, lower_open=True, count=(2, 2), doc=doc)
+# A range setting: two positive scale factors 'lo hi', (1, 1) changing nothing.
+_RANGE = dict(kind=tuple, lower=0.0, lower_open=True, count=(2, 2))
 
 
 # The numeric prefix of robust planning's settings (robust_repetitions, robust_mass, ...).
@@ -59,9 +59,13 @@ class RobustSettings:
     xfrc_rate: float = setting(
         0.1, lower=0.0, lower_open=True,
         doc="time constant of the wrench's Ornstein-Uhlenbeck process (s)")
-    mass: tuple = _range("body mass and inertia scale factors 'lo hi' (uniform per body)")
-    friction: tuple = _range("geom friction scale factors 'lo hi' (uniform per geom)")
-    gain: tuple = _range("actuator gain (gainprm[0]) scale factors 'lo hi' (uniform per actuator)")
+    mass: tuple = setting(
+        (1.0, 1.0), **_RANGE, doc="body mass and inertia scale factors 'lo hi' (uniform per body)")
+    friction: tuple = setting(
+        (1.0, 1.0), **_RANGE, doc="geom friction scale factors 'lo hi' (uniform per geom)")
+    gain: tuple = setting(
+        (1.0, 1.0), **_RANGE,
+        doc="actuator gain (gainprm[0]) scale factors 'lo hi' (uniform per actuator)")
     risk: int = setting(
         MEAN, kind=int, choices={MEAN: "mean", WORST: "worst case", CVAR: "CVaR"},
         doc="how a candidate's K returns make its score")
