@@ -677,7 +677,7 @@ def test_every_mapping_of_the_adapter_has_a_row():
 
     from recede.server.rpc import service
 
-    source = inspect.getsource(service._call)
+    source = inspect.getsource(service._abort)  # _call and _stream_rpc both map through it
     codes = set(re.findall(r"grpc\.StatusCode\.(\w+)", source))
     caught = {name.strip() for group in re.findall(r"except \(?([\w, ]+?)\)? as e", source)
               for name in group.split(",")}
