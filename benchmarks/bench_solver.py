@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+from bench_robust import iteration_ms  # the same measure: median after warm-up, 1 thread
 
 from recede.server.engine.agent import Agent
 from recede.server.engine.registry import task_definitions
@@ -43,18 +43,6 @@ def _settings(budget: tuple[int, int]) -> dict:
                                         "agent_ls_iterations": budget[1]}
 
 
-def iteration_ms(task: str, budget: tuple[int, int], repeats: int) -> float:
-    """Median planner iteration time (ms) of ``task`` at ``budget``, one rollout thread."""
-    with Agent(task, settings=_settings(budget), nthread=1) as agent:
-        agent.planner_step(3)  # warm-up: buffers, the execution choice
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            agent.planner_step()
-            times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
-
-
 def closed_loop(task: str, budget: tuple[int, int], seeds: int) -> tuple[int, int]:
     """``(successes, runs)`` of the task's demo at ``budget`` over seeds ``0..seeds-1``."""
     ok = 0
@@ -75,7 +63,7 @@ def bench(tasks: list[str], repeats: int, seeds: int) -> dict:
             row = {"planner": agent.planner_name,
                    "model": [int(opt.iterations), int(opt.ls_iterations)], "budgets": {}}
         for budget in BUDGETS:
-            cell = {"iteration_ms": iteration_ms(task, budget, repeats)}
+            cell = {"iteration_ms": iteration_ms(task, _settings(budget), repeats)}
             if seeds:
                 cell["successes"] = closed_loop(task, budget, seeds)
             row["budgets"][_label(budget)] = cell
