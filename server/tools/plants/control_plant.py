@@ -45,6 +45,9 @@ class ControlPlant(RemotePlant):
         except BaseException:
             self._control.close()
             raise
+        # The plant's clock starts now that it can run: counted from before the wait, a paced
+        # plant would run unpaced until it caught up with the time the wait took.
+        self._start_clock()
 
     def _push_state(self, **task_state) -> None:
         """Sends the physics on the stream (a SetState when the plant sets task state)."""

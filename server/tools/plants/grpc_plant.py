@@ -172,6 +172,10 @@ class RemotePlant:
         self._push_state()  # the plant's physics; the server's task state comes back
         if background:
             client.start_planning()
+        self._start_clock()
+
+    def _start_clock(self) -> None:
+        """Starts the plant's pacing clock (a subclass that waits on setup restarts it after)."""
         self._wall_start, self._sim_start = _time.perf_counter(), self.data.time
 
     @property

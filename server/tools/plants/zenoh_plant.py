@@ -84,6 +84,7 @@ class ZenohPlant(RemotePlant):
                          slowdown=slowdown)
         if streamed:  # the stream publishes after an iteration: start from the current one
             self._fetch_policy()
+        self._start_clock()  # after the waits above: a paced plant must not start behind
 
     def planner_step(self, iterations: int = 1) -> None:
         """The server plans in the background: the plant adopts the newest answer it has.
