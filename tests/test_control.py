@@ -60,9 +60,11 @@ def test_states_go_in_and_each_new_policy_comes_out(particle):
         wait_until(lambda: particle.get_state().time == pytest.approx(0.5), DEADLINE,
                    "the last state set")
         np.testing.assert_allclose(particle.get_state().qpos, [0.1, -0.05])
-        # New policies arrive without being asked for, newer each time, with the state then.
-        wait_until(lambda: stream.newest()[0].iteration > first.iteration + 2, DEADLINE,
-                   "newer policies")
+        # New policies arrive without being asked for, newer each time, each with the agent's
+        # state when it was sent: soon one planned after the last state came.
+        wait_until(lambda: stream.newest()[0].iteration > first.iteration + 2
+                   and stream.newest()[1].time == pytest.approx(0.5), DEADLINE,
+                   "a newer policy sent after the last state")
         policy, state = stream.newest()
         assert policy.published > 0 and state.time == pytest.approx(0.5)
         assert np.shape(policy.action(state.time)) == (2,)
